@@ -1,0 +1,40 @@
+# README's two commands: `make demo` (the paper's formation) and `make test` (the test suite).
+VENV   ?= .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed-stamp
+
+.PHONY: venv demo test test-all lint bench mosquitto clean
+
+$(STAMP): pyproject.toml
+	python3 -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e '.[dev]'
+	touch $(STAMP)
+
+venv: $(STAMP)
+
+# Mosquitto is the broker the integration tests start on a free loopback port.
+mosquitto:
+	@command -v mosquitto >/dev/null 2>&1 || { \
+	  echo "installing mosquitto (Debian package)"; \
+	  (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq mosquitto) \
+	  || { echo "error: mosquitto is needed by the tests; install it (apt-get install mosquitto)"; exit 1; }; }
+
+demo: $(STAMP)
+	$(VENV)/bin/fleet lab configs/paper10.yaml --controller both --plot out/demo --json out/demo/summary.json
+
+test: $(STAMP) mosquitto
+	$(PY) -m pytest -m "not slow"
+
+test-all: $(STAMP) mosquitto
+	$(PY) -m pytest
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check companion sitl_shim tests benchmarks
+	$(VENV)/bin/mypy
+
+bench: $(STAMP)
+	$(PY) benchmarks/run_all.py
+
+clean:
+	rm -rf $(VENV) out .pytest_cache .mypy_cache

@@ -1,0 +1,185 @@
+"""``fleet lab``: the in-process simulator (no network). Physics at a fixed step, sensing and
+control at their configured rates with zero-order hold, bearing noise, latency, dropout and
+disturbances as configured. The follower law is the same ``BearingFollower`` the companion runs.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from companion.controllers import Controller, PDController, make_controller
+from companion.estimators import estimator_factory
+from companion.follower import BearingFollower
+from companion.metrics import Summary, e_m_series, summarize
+from companion.scenario import Scenario
+from sitl_shim.bearing_noise import perturb
+from sitl_shim.disturbances import Disturbance, disturbances_for
+from sitl_shim.dynamics import double_integrator_step
+
+FloatArray = NDArray[np.float64]
+DIVERGED_M = 1.0e3  # any agent this far from the start: stop, the run diverged
+
+
+@dataclass
+class LabResult:
+    """A simulated run as data: series at the control rate and the summary."""
+
+    scenario: Scenario
+    controller: str
+    t_s: FloatArray
+    positions_m: FloatArray  # (T, n, 3)
+    accel_cmd_m_s2: FloatArray  # (T, n_f, 3) follower commands actually sent
+    e_m: FloatArray
+    saturated_steps: int
+    stale_steps: int
+    diverged: bool
+    summary: Summary = field(init=False)
+
+    def __post_init__(self) -> None:
+        sc = self.scenario
+        self.summary = summarize(
+            self.controller,
+            self.t_s,
+            self.positions_m,
+            self.accel_cmd_m_s2,
+            sc.desired_positions(),
+            sc.row_edges(),
+            [sc.row(i) for i in sc.leader_ids],
+            [sc.row(i) for i in sc.follower_ids],
+            sc.metric_window_s,
+            diverged=self.diverged,
+        )
+
+
+def simulate(
+    sc: Scenario,
+    controller: str | None = None,
+    controller_factory: Callable[[], Controller] | None = None,
+    progress: Callable[[float], None] | None = None,
+) -> LabResult:
+    """Fly scenario ``sc`` in process. ``controller`` picks sta|pd (default: the scenario's);
+    ``controller_factory`` overrides it (tests use it for the paper's printed PD sign)."""
+    kind = controller or sc.controller.kind
+    rates = sc.rates
+    dt = 1.0 / rates.physics_hz
+    n_steps = int(round(sc.duration_s * rates.physics_hz))
+    k_sense = max(1, int(round(rates.physics_hz / rates.sensing_hz)))
+    k_ctrl = max(1, int(round(rates.physics_hz / rates.control_hz)))
+    rng = np.random.default_rng(sc.seed)
+    noise_deg = float(sc.sensors.get("noise_deg", 0.0) or 0.0)
+    latency_s = float(sc.sensors.get("latency_s", 0.0) or 0.0)
+    dropout = float(sc.sensors.get("dropout", 0.0) or 0.0)
+    max_range = sc.sensors.get("max_range_m")
+    max_range_m = float(max_range) if max_range is not None else math.inf
+
+    rows_l = [sc.row(i) for i in sc.leader_ids]
+    rows_f = [sc.row(i) for i in sc.follower_ids]
+    make_est = estimator_factory(sc.estimator.kind, sc.estimator.params)
+    followers: list[BearingFollower] = []
+    for fid in sc.follower_ids:
+        ctrl = controller_factory() if controller_factory else make_controller(sc.controller, kind)
+        followers.append(BearingFollower(fid, sc.desired_bearings_of(fid), ctrl, make_est))
+    nbr_rows = [[sc.row(j) for j in f.neighbours] for f in followers]
+    leader_traj = [sc.agent(i).trajectory for i in sc.leader_ids]
+    dists: list[tuple[int, Disturbance]] = []
+    for fid in sc.follower_ids:
+        d = disturbances_for(sc.disturbances, fid, False, sc.seed)
+        if d is not None:
+            dists.append((sc.row(fid), d))
+
+    p = sc.initial_positions()
+    p0 = p.copy()
+    v = np.zeros_like(p)
+    u_hold = np.zeros((len(rows_f), 3))
+    pending: deque[tuple[float, int, dict[int, FloatArray]]] = deque()  # (deliver_t, follower k, frame)
+    frame_t: list[float] = [-1.0] * len(followers)
+
+    n_ctrl = n_steps // k_ctrl + 1
+    t_log = np.empty(n_ctrl)
+    pos_log = np.empty((n_ctrl, sc.n, 3))
+    u_log = np.empty((n_ctrl, len(rows_f), 3))
+    n_log = 0
+    saturated = 0
+    stale_steps = 0
+    diverged = False
+    fl = np.array(rows_f)
+    report_every = max(1, n_steps // 20)
+
+    for step in range(n_steps + 1):
+        t = step * dt
+        if step % k_sense == 0:
+            for k, f in enumerate(followers):
+                i = rows_f[k]
+                frame: dict[int, FloatArray] = {}
+                for j, rj in zip(f.neighbours, nbr_rows[k], strict=True):
+                    d = p[rj] - p[i]
+                    dist = float(np.linalg.norm(d))
+                    if dist <= 1e-9 or dist > max_range_m:
+                        continue
+                    if dropout and rng.random() < dropout:
+                        continue
+                    g = d / dist
+                    frame[j] = perturb(g, noise_deg, rng) if noise_deg > 0 else g
+                pending.append((t + latency_s, k, frame))
+        while pending and pending[0][0] <= t + 1e-12:
+            _, k, frame = pending.popleft()
+            followers[k].observe(round(pending_time(t, latency_s), 9), frame)
+            frame_t[k] = t
+        if step % k_ctrl == 0:
+            for k, f in enumerate(followers):
+                out = f.command(t)
+                u_hold[k] = out.accel_m_s2
+                saturated += int(out.output.saturated)
+                stale_steps += int(not out.healthy)
+            t_log[n_log] = t
+            pos_log[n_log] = p
+            u_log[n_log] = u_hold
+            n_log += 1
+            if progress and step % report_every < k_ctrl:
+                progress(t)
+        if step == n_steps:
+            break
+        # physics over [t, t + dt]: leaders velocity-commanded (midpoint), followers p'' = u + Δ
+        tm = t + 0.5 * dt
+        for r, traj in zip(rows_l, leader_traj, strict=True):
+            assert traj is not None
+            vr = traj.velocity(tm)
+            p[r] = p[r] + vr * dt
+            v[r] = vr
+        acc = u_hold.copy()
+        for r, d in dists:
+            acc[rows_f.index(r)] += d.accel(t, p[r])
+        pf, vf = double_integrator_step(p[fl], v[fl], acc, dt)
+        p[fl] = pf
+        v[fl] = vf
+        if step % k_ctrl == 0 and (
+            not np.all(np.isfinite(p)) or float(np.max(np.abs(p - p0))) > DIVERGED_M
+        ):
+            diverged = True
+            break
+
+    t_log = t_log[:n_log]
+    pos_log = pos_log[:n_log]
+    u_log = u_log[:n_log]
+    em = (
+        e_m_series(pos_log, sc.row_edges(), sc.desired_edge_bearings(), len(rows_f))
+        if np.all(np.isfinite(pos_log))
+        else np.full(n_log, np.nan)
+    )
+    return LabResult(sc, kind, t_log, pos_log, u_log, em, saturated, stale_steps, diverged)
+
+
+def pending_time(t_deliver: float, latency_s: float) -> float:
+    """The sensor timestamp of a frame delivered at ``t_deliver`` after ``latency_s``."""
+    return t_deliver - latency_s
+
+
+def paper_sign_pd(sc: Scenario) -> Callable[[], Controller]:
+    """Factory of the PD with the paper's printed (diverging) sign, for tests and ``--pd-sign``."""
+    return lambda: PDController(sc.controller.pd, sc.controller.limits, paper_sign=True)

@@ -1,0 +1,108 @@
+"""The follower's bearing-only control core: bearings in, acceleration command out (pure).
+
+One object per follower, used by the companion process, the in-process simulator (``fleet
+lab``) and the benchmarks alike. It keeps one rate estimator per neighbour, forms
+
+    e_i = −Σ_j (g_ij − g*_ij),     ε_i = −Σ_j ġ_ij   (ġ from the estimators)
+
+and runs the configured controller. Positions and velocities are never used (Assumption 3).
+A neighbour without a sample newer than ``stale_after_s`` makes the step unhealthy: the output
+is then a zero acceleration and the caller decides what to do (the companion requests Hold).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from companion.controllers import ControlOutput, Controller
+from companion.estimators import RateEstimator
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class FollowerStep:
+    """Result of one follower update at sensor time ``t_s``."""
+
+    t_s: float
+    output: ControlOutput
+    e: FloatArray
+    eps: FloatArray
+    healthy: bool
+    stale: tuple[int, ...]  # neighbour ids without a fresh sample
+    rejected: tuple[int, ...]  # neighbour samples refused by their estimator in this frame
+
+    @property
+    def accel_m_s2(self) -> FloatArray:
+        return self.output.accel_m_s2
+
+
+class BearingFollower:
+    def __init__(
+        self,
+        agent_id: int,
+        desired: Mapping[int, FloatArray],
+        controller: Controller,
+        estimator_factory: Callable[[], RateEstimator],
+        stale_after_s: float = 0.5,
+    ) -> None:
+        if not desired:
+            raise ValueError(f"follower {agent_id} has no neighbours")
+        self.agent_id = agent_id
+        self.neighbours = tuple(sorted(desired))
+        self._g_star = np.array([np.asarray(desired[j], dtype=float) for j in self.neighbours])
+        self.controller = controller
+        self._make_est = estimator_factory
+        self.estimators: dict[int, RateEstimator] = {j: estimator_factory() for j in self.neighbours}
+        self.stale_after_s = stale_after_s
+
+    def reset(self) -> None:
+        self.controller.reset()
+        self.estimators = {j: self._make_est() for j in self.neighbours}
+
+    def set_controller(self, controller: Controller) -> None:
+        """Switch controllers (fleet command ``set-controller``); the new one starts from rest."""
+        controller.reset()
+        self.controller = controller
+
+    def observe(self, t_s: float, bearings: Mapping[int, FloatArray]) -> tuple[int, ...]:
+        """Feed the bearings of one frame measured at sensor time ``t_s`` (neighbours may be
+        missing from a frame). Returns the neighbours whose sample was refused."""
+        rejected = []
+        for j, g in bearings.items():
+            est = self.estimators.get(j)
+            if est is None or not est.update(t_s, g):
+                rejected.append(j)
+        return tuple(rejected)
+
+    def command(self, t_s: float, rejected: tuple[int, ...] = ()) -> FollowerStep:
+        """Compute the command at time ``t_s`` from the latest estimates."""
+        stale = []
+        gs = np.empty((len(self.neighbours), 3))
+        rates = np.empty((len(self.neighbours), 3))
+        for k, j in enumerate(self.neighbours):
+            est = self.estimators[j]
+            last = est.t_s
+            if last is None or t_s - last > self.stale_after_s:
+                stale.append(j)
+                gs[k] = self._g_star[k]
+                rates[k] = 0.0
+            else:
+                gs[k] = est.bearing
+                rates[k] = est.rate
+        e = -(gs - self._g_star).sum(axis=0)
+        eps = -rates.sum(axis=0)
+        if stale:
+            zero = np.zeros(3)
+            out = ControlOutput(t_s, zero, zero, False)
+            return FollowerStep(t_s, out, e, eps, False, tuple(stale), rejected)
+        out = self.controller.update(t_s, e, eps)
+        return FollowerStep(t_s, out, e, eps, True, (), rejected)
+
+    def update(self, t_s: float, bearings: Mapping[int, FloatArray]) -> FollowerStep:
+        """``observe`` a frame, then ``command`` at its time (the event-driven drive)."""
+        return self.command(t_s, self.observe(t_s, bearings))

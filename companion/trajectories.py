@@ -1,0 +1,156 @@
+"""Leader reference trajectories: named, parameterised kinds evaluated at formation time t [s].
+
+Every kind gives a reference velocity ``v_r(t)`` [m/s; ENU] (what a leader flies, the paper's
+eq. 7) and, by integration from the leader's initial position, a reference position. Kinds:
+
+- ``paper``: the paper's Section IV profile; ``bumps: true`` adds leader 1's speed changes on
+  (20, 24] s and (50, 54] s.
+- ``constant``: ``velocity: [vx, vy, vz]``.
+- ``sinusoid``: ``offset + amplitude * sin(2π freq_hz t + phase_rad)`` per axis.
+- ``waypoints``: ``points: [[t, dx, dy, dz], ...]`` offsets from the initial position at absolute
+  times (an implicit ``[0, 0, 0, 0]`` first); piecewise-constant velocity between them, zero after.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from companion.errors import ConfigError
+
+FloatArray = NDArray[np.float64]
+
+
+class Trajectory(Protocol):
+    """One-method contract for a leader reference: velocity [m/s; ENU] at formation time t_s."""
+
+    def velocity(self, t_s: float) -> FloatArray: ...
+
+
+@dataclass(frozen=True)
+class PaperTrajectory:
+    """The paper's eq. for v_1 = v_2 (Section IV); ``bumps`` adds leader 1's exceptions."""
+
+    bumps: bool = False
+
+    def velocity(self, t_s: float) -> FloatArray:
+        t = t_s
+        vx = 0.03 + 0.075 * math.sin(0.05 * t)
+        if self.bumps and 20.0 < t <= 24.0:
+            vx = 0.018 + 0.012 * math.cos(math.pi * (t - 20.0) / 2.0) + 0.075 * math.sin(0.05 * t)
+        elif self.bumps and 50.0 < t <= 54.0:
+            vx = 0.06 - 0.03 * math.cos(math.pi * (t - 50.0) / 2.0) + 0.075 * math.sin(0.05 * t)
+        vy = 0.075 * math.cos(0.05 * t) + 0.075 * math.sin(2.0 * t)
+        return np.array([vx, vy, 0.048])
+
+
+@dataclass(frozen=True)
+class ConstantTrajectory:
+    velocity_m_s: tuple[float, float, float]
+
+    def velocity(self, t_s: float) -> FloatArray:
+        return np.array(self.velocity_m_s, dtype=float)
+
+
+@dataclass(frozen=True)
+class SinusoidTrajectory:
+    amplitude_m_s: tuple[float, float, float]
+    freq_hz: float
+    offset_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    phase_rad: float = 0.0
+
+    def velocity(self, t_s: float) -> FloatArray:
+        s = math.sin(2.0 * math.pi * self.freq_hz * t_s + self.phase_rad)
+        return np.array(self.offset_m_s, dtype=float) + np.array(self.amplitude_m_s) * s
+
+
+@dataclass(frozen=True)
+class WaypointTrajectory:
+    """Waypoints ``(t_s, offset [m; ENU])`` with strictly increasing times, starting at t = 0."""
+
+    times_s: tuple[float, ...]
+    offsets_m: tuple[tuple[float, float, float], ...]
+
+    def velocity(self, t_s: float) -> FloatArray:
+        for k in range(1, len(self.times_s)):
+            if self.times_s[k - 1] <= t_s < self.times_s[k]:
+                dt = self.times_s[k] - self.times_s[k - 1]
+                return (np.array(self.offsets_m[k]) - np.array(self.offsets_m[k - 1])) / dt
+        return np.zeros(3)
+
+
+def _vec3(field: str, value: Any) -> tuple[float, float, float]:
+    try:
+        arr = [float(x) for x in value]
+    except (TypeError, ValueError):
+        raise ConfigError(field, f"expected a list of 3 numbers, got {value!r}") from None
+    if len(arr) != 3:
+        raise ConfigError(field, f"expected 3 numbers, got {len(arr)}: {value!r}")
+    if not all(math.isfinite(x) for x in arr):
+        raise ConfigError(field, f"must be finite, got {value!r}")
+    return (arr[0], arr[1], arr[2])
+
+
+def _number(field: str, value: Any) -> float:
+    if isinstance(value, bool):
+        raise ConfigError(field, f"expected a number, got {value!r}")
+    try:
+        x = float(value)
+    except (TypeError, ValueError):
+        raise ConfigError(field, f"expected a number, got {value!r}") from None
+    if not math.isfinite(x):
+        raise ConfigError(field, f"must be finite, got {value!r}")
+    return x
+
+
+def trajectory_from_spec(field: str, spec: Mapping[str, Any]) -> Trajectory:
+    """Build a trajectory from its scenario mapping; errors name ``field``."""
+    if not isinstance(spec, Mapping):
+        raise ConfigError(field, f"expected a mapping with 'kind', got {spec!r}")
+    kind = spec.get("kind")
+    if kind == "paper":
+        return PaperTrajectory(bumps=bool(spec.get("bumps", False)))
+    if kind == "constant":
+        return ConstantTrajectory(_vec3(f"{field}.velocity", spec.get("velocity")))
+    if kind == "sinusoid":
+        return SinusoidTrajectory(
+            amplitude_m_s=_vec3(f"{field}.amplitude", spec.get("amplitude")),
+            freq_hz=_number(f"{field}.freq_hz", spec.get("freq_hz")),
+            offset_m_s=_vec3(f"{field}.offset", spec.get("offset", [0, 0, 0])),
+            phase_rad=_number(f"{field}.phase_rad", spec.get("phase_rad", 0.0)),
+        )
+    if kind == "waypoints":
+        pts = spec.get("points")
+        if not isinstance(pts, list) or not pts:
+            raise ConfigError(f"{field}.points", f"expected a non-empty list, got {pts!r}")
+        times = [0.0]
+        offs: list[tuple[float, float, float]] = [(0.0, 0.0, 0.0)]
+        for k, row in enumerate(pts):
+            if not isinstance(row, list) or len(row) != 4:
+                raise ConfigError(f"{field}.points[{k}]", f"expected [t, dx, dy, dz], got {row!r}")
+            t = _number(f"{field}.points[{k}][0]", row[0])
+            if t <= times[-1]:
+                raise ConfigError(f"{field}.points[{k}][0]", f"times must increase, got {t}")
+            times.append(t)
+            offs.append(_vec3(f"{field}.points[{k}][1:]", row[1:]))
+        return WaypointTrajectory(tuple(times), tuple(offs))
+    raise ConfigError(
+        f"{field}.kind", f"unknown trajectory kind {kind!r} (paper, constant, sinusoid, waypoints)"
+    )
+
+
+def integrate_position(
+    traj: Trajectory, p0: FloatArray, t_s: float, dt_s: float = 1e-3
+) -> FloatArray:
+    """Reference position at t_s: ``p0 + ∫₀ᵗ v_r`` by the midpoint rule with step dt_s."""
+    p = np.asarray(p0, dtype=float).copy()
+    n = max(1, int(math.ceil(t_s / dt_s)))
+    h = t_s / n
+    for k in range(n):
+        p += traj.velocity((k + 0.5) * h) * h
+    return p
