@@ -97,8 +97,7 @@ def simulate(
     p0 = p.copy()
     v = np.zeros_like(p)
     u_hold = np.zeros((len(rows_f), 3))
-    pending: deque[tuple[float, int, dict[int, FloatArray]]] = deque()  # (deliver_t, follower k, frame)
-    frame_t: list[float] = [-1.0] * len(followers)
+    pending: deque[tuple[float, int, dict[int, FloatArray]]] = deque()  # (deliver_t, k, frame)
 
     n_ctrl = n_steps // k_ctrl + 1
     t_log = np.empty(n_ctrl)
@@ -109,9 +108,12 @@ def simulate(
     stale_steps = 0
     diverged = False
     fl = np.array(rows_f)
+    dist_k = [(rows_f.index(r), d) for r, d in dists]
     report_every = max(1, n_steps // 20)
+    lat_steps = int(math.ceil(latency_s * rates.physics_hz - 1e-9)) if latency_s > 0 else 0
 
-    for step in range(n_steps + 1):
+    step = 0
+    while True:
         t = step * dt
         if step % k_sense == 0:
             for k, f in enumerate(followers):
@@ -119,18 +121,17 @@ def simulate(
                 frame: dict[int, FloatArray] = {}
                 for j, rj in zip(f.neighbours, nbr_rows[k], strict=True):
                     d = p[rj] - p[i]
-                    dist = float(np.linalg.norm(d))
+                    dist = math.sqrt(float(d @ d))
                     if dist <= 1e-9 or dist > max_range_m:
                         continue
                     if dropout and rng.random() < dropout:
                         continue
                     g = d / dist
                     frame[j] = perturb(g, noise_deg, rng) if noise_deg > 0 else g
-                pending.append((t + latency_s, k, frame))
-        while pending and pending[0][0] <= t + 1e-12:
-            _, k, frame = pending.popleft()
-            followers[k].observe(round(pending_time(t, latency_s), 9), frame)
-            frame_t[k] = t
+                pending.append((t, k, frame))
+        while pending and pending[0][0] + latency_s <= t + 1e-12:
+            t_meas, k, frame = pending.popleft()
+            followers[k].observe(t_meas, frame)
         if step % k_ctrl == 0:
             for k, f in enumerate(followers):
                 out = f.command(t)
@@ -143,26 +144,40 @@ def simulate(
             n_log += 1
             if progress and step % report_every < k_ctrl:
                 progress(t)
-        if step == n_steps:
+            if not np.all(np.isfinite(p)) or float(np.max(np.abs(p - p0))) > DIVERGED_M:
+                diverged = True
+                break
+        if step >= n_steps:
             break
-        # physics over [t, t + dt]: leaders velocity-commanded (midpoint), followers p'' = u + Δ
-        tm = t + 0.5 * dt
+        # physics up to the next sensing/control/delivery event, the command held (ZOH)
+        nxt = min(
+            (step // k_sense + 1) * k_sense,
+            (step // k_ctrl + 1) * k_ctrl,
+            n_steps,
+        )
+        if pending and lat_steps:
+            nxt = min(nxt, max(step + 1, int(round(pending[0][0] * rates.physics_hz)) + lat_steps))
+        n_sub = nxt - step
+        # leaders: velocity-commanded, midpoint rule at the physics step
         for r, traj in zip(rows_l, leader_traj, strict=True):
             assert traj is not None
-            vr = traj.velocity(tm)
-            p[r] = p[r] + vr * dt
+            for s_ in range(n_sub):
+                vr = traj.velocity((step + s_ + 0.5) * dt)
+                p[r] += vr * dt
             v[r] = vr
-        acc = u_hold.copy()
-        for r, d in dists:
-            acc[rows_f.index(r)] += d.accel(t, p[r])
-        pf, vf = double_integrator_step(p[fl], v[fl], acc, dt)
+        pf, vf = p[fl], v[fl]
+        if dist_k:
+            for s_ in range(n_sub):
+                acc = u_hold.copy()
+                ts = (step + s_) * dt
+                for k, d in dist_k:
+                    acc[k] += d.accel(ts, pf[k])
+                pf, vf = double_integrator_step(pf, vf, acc, dt)
+        else:  # exact over the whole held interval
+            pf, vf = double_integrator_step(pf, vf, u_hold, n_sub * dt)
         p[fl] = pf
         v[fl] = vf
-        if step % k_ctrl == 0 and (
-            not np.all(np.isfinite(p)) or float(np.max(np.abs(p - p0))) > DIVERGED_M
-        ):
-            diverged = True
-            break
+        step = nxt
 
     t_log = t_log[:n_log]
     pos_log = pos_log[:n_log]
@@ -173,11 +188,6 @@ def simulate(
         else np.full(n_log, np.nan)
     )
     return LabResult(sc, kind, t_log, pos_log, u_log, em, saturated, stale_steps, diverged)
-
-
-def pending_time(t_deliver: float, latency_s: float) -> float:
-    """The sensor timestamp of a frame delivered at ``t_deliver`` after ``latency_s``."""
-    return t_deliver - latency_s
 
 
 def paper_sign_pd(sc: Scenario) -> Callable[[], Controller]:

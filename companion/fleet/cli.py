@@ -1,0 +1,241 @@
+"""``fleet``: fly, check and report bearing-only formations.
+
+Subcommands:
+  fleet check SCENARIO          rigidity (rank 3n−4) and Lemma 1 (B_ff nonsingular) verdicts
+  fleet lab SCENARIO            the in-process simulator: Table II in seconds, no network
+  fleet run SCENARIO            the full stack: broker + sitl-shim + one companion per vehicle
+  fleet report DIR              metrics, plots and a one-page report from a run directory
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from companion.errors import ConfigError, FormationError
+
+PAPER_TABLE_II = {
+    "sta": {"min": 0.0014, "median": 0.0036, "max": 0.0070},
+    "pd": {"min": 0.0040, "median": 0.0081, "max": 0.0316},
+}
+
+EPILOG = """\
+examples:
+  fleet check configs/paper10.yaml
+  fleet lab configs/paper10.yaml --controller both --plot out/lab
+  fleet lab configs/paper10.yaml --set sensors.noise_deg=0.2 --set estimator.kind=kalman
+  fleet run configs/paper10.yaml --controller both --out out/demo
+  fleet report out/demo
+
+--set takes dotted keys into the scenario file, values in YAML: controller.kind=pd,
+rates.control_hz=100, agents.2.initial=[0,0,5], disturbances.3=[{kind: constant, accel: [0.2,0,0]}]
+"""
+
+
+def _add_scenario_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("scenario", help="scenario YAML file (e.g. configs/paper10.yaml)")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a scenario field (dotted key, YAML value); repeatable",
+    )
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="fleet",
+        description="Fly, check and report bearing-only Super-Twisting formations.",
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    pc = sub.add_parser(
+        "check",
+        help="print the rigidity and Lemma 1 verdicts of a scenario's desired formation",
+        description="Checks that the desired formation is infinitesimally bearing rigid "
+        "(rank of the bearing rigidity matrix = 3n-4) and that the follower block B_ff of the "
+        "bearing Laplacian is nonsingular (the target formation is unique, Lemma 1). "
+        "Exit 0 when both hold, 1 otherwise.",
+    )
+    _add_scenario_args(pc)
+
+    pl = sub.add_parser(
+        "lab",
+        help="fly a scenario in the in-process simulator (no network) and compare with Table II",
+        description="Physics at rates.physics_hz, sensing and control at their rates with "
+        "zero-order hold, noise and disturbances as configured, the same follower code as the "
+        "companion. Prints the paper's Table II row beside ours.",
+    )
+    _add_scenario_args(pl)
+    pl.add_argument(
+        "--controller",
+        choices=["sta", "pd", "both"],
+        default=None,
+        help="controller to fly (default: the scenario's controller.kind)",
+    )
+    pl.add_argument(
+        "--json", metavar="PATH", help="write the summary (both: a mapping per controller)"
+    )
+    pl.add_argument("--plot", metavar="DIR", help="write the Fig. 3-6 equivalents as PNG into DIR")
+    pl.add_argument("--quiet", action="store_true", help="no progress output")
+
+    pr = sub.add_parser(
+        "run",
+        help="fly a scenario through the full stack (broker, sitl-shim, companions)",
+        description="Starts a broker (embedded unless --broker), the shim and one companion "
+        "process per vehicle, flies the scenario, stops everything and writes a report.",
+    )
+    pp = sub.add_parser(
+        "report", help="metrics, plots and a report page from a `fleet run` directory"
+    )
+    try:
+        from companion.fleet.run import add_run_arguments
+
+        add_run_arguments(pr)
+    except ImportError:  # pragma: no cover - during development only
+        _add_scenario_args(pr)
+    try:
+        from companion.fleet.report import add_report_arguments
+
+        add_report_arguments(pp)
+    except ImportError:  # pragma: no cover
+        pp.add_argument("dir")
+    return parser
+
+
+def _fmt(x: float | None, nd: int = 4) -> str:
+    if x is None:
+        return "-"
+    return f"{x:.{nd}f}"
+
+
+def print_table(rows: list[tuple[str, dict[str, float]]]) -> None:
+    print(f"{'e_m over window':<28}{'min':>10}{'median':>10}{'max':>10}")
+    for label, r in rows:
+        print(f"{label:<28}{_fmt(r['min']):>10}{_fmt(r['median']):>10}{_fmt(r['max']):>10}")
+
+
+def cmd_check(args: argparse.Namespace) -> int:
+    from companion.scenario import check_formation_report, load_scenario
+
+    sc = load_scenario(args.scenario, args.overrides, check_formation=False)
+    rep = check_formation_report(sc)
+    print(
+        f"scenario {sc.name}: {sc.n} agents ({len(sc.leader_ids)} leaders, "
+        f"{len(sc.follower_ids)} followers), {rep.n_edges} undirected edges"
+    )
+    verdict = "infinitesimally bearing rigid" if rep.rigid else "NOT infinitesimally bearing rigid"
+    print(f"bearing rigidity rank: {rep.rank} (3n-4 = {rep.rank_needed}): {verdict}")
+    l1 = (
+        "nonsingular: unique target formation (Lemma 1)"
+        if rep.lemma1
+        else "SINGULAR: target not unique"
+    )
+    print(f"B_ff eigenvalues: min {rep.bff_eig_min:.6f}, max {rep.bff_eig_max:.6f}: {l1}")
+    return 0 if rep.rigid and rep.lemma1 else 1
+
+
+def cmd_lab(args: argparse.Namespace) -> int:
+    from companion.fleet.lab import simulate
+    from companion.scenario import load_scenario
+
+    sc = load_scenario(args.scenario, args.overrides)
+    kinds = ["sta", "pd"] if args.controller == "both" else [args.controller or sc.controller.kind]
+    results = {}
+    for kind in kinds:
+        t0 = time.perf_counter()
+
+        tty = sys.stderr.isatty()
+
+        def progress(t: float, kind: str = kind, tty: bool = tty) -> None:
+            if args.quiet:
+                return
+            if tty:
+                print(
+                    f"\r{kind}: t = {t:6.1f} / {sc.duration_s:.0f} s",
+                    end="",
+                    file=sys.stderr,
+                    flush=True,
+                )
+            elif int(round(t / sc.duration_s * 20)) % 5 == 0:  # a line per quarter
+                print(f"{kind}: t = {t:6.1f} / {sc.duration_s:.0f} s", file=sys.stderr, flush=True)
+
+        res = simulate(sc, kind, progress=progress)
+        if not args.quiet:
+            print(
+                f"\r{kind}: {sc.duration_s:.0f} s simulated in {time.perf_counter() - t0:.1f} s",
+                file=sys.stderr,
+            )
+        results[kind] = res
+    w = sc.metric_window_s
+    rows: list[tuple[str, dict[str, float]]] = []
+    for kind, res in results.items():
+        if kind in PAPER_TABLE_II and sc.name == "paper10":
+            rows.append((f"paper {kind.upper()}", PAPER_TABLE_II[kind]))
+        rows.append((f"lab {kind.upper()}", res.summary.table_ii))
+    print(f"\nTable II: e_m over t in [{w[0]:g}, {w[1]:g}] s")
+    print_table(rows)
+    for kind, res in results.items():
+        s = res.summary
+        print(
+            f"{kind.upper()}: converged (e_m<0.01) at {_fmt(s.t_converge_s, 2)} s, final position "
+            f"error {s.pos_err_final_m:.4f} m, u_rms {s.u_rms:.4f} m/s^2, TV {s.tv_per_s:.3f} "
+            f"m/s^2/s, min separation {s.min_separation_m:.3f} m, clamped steps "
+            f"{res.saturated_steps}{', DIVERGED' if s.diverged else ''}"
+        )
+    if args.json:
+        out = Path(args.json)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        data: object = (
+            {k: r.summary.to_dict() for k, r in results.items()}
+            if len(results) > 1
+            else next(iter(results.values())).summary.to_dict()
+        )
+        out.write_text(json.dumps(data, indent=2) + "\n")
+        print(f"summary written to {out}")
+    if args.plot:
+        from companion.fleet import plots
+
+        paths = plots.plot_lab(results, Path(args.plot))
+        print(f"plots written to {args.plot}: " + ", ".join(p.name for p in paths))
+    return 1 if any(r.summary.diverged for r in results.values()) else 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        if args.command == "check":
+            return cmd_check(args)
+        if args.command == "lab":
+            return cmd_lab(args)
+        if args.command == "run":
+            from companion.fleet.run import run_command
+
+            return run_command(args)
+        if args.command == "report":
+            from companion.fleet.report import report_command
+
+            return report_command(args)
+    except ConfigError as exc:
+        print(f"fleet: invalid scenario: {exc}", file=sys.stderr)
+        return 2
+    except FormationError as exc:
+        print(f"fleet: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("fleet: interrupted", file=sys.stderr)
+        return 130
+    parser.error(f"unknown command {args.command}")
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
