@@ -23,8 +23,10 @@ mosquitto:
 demo: $(STAMP)
 	$(VENV)/bin/fleet lab configs/paper10.yaml --controller both --plot out/demo --json out/demo/summary.json
 
+# pytest exits 5 when it collected no test: that is a failure here, not a pass.
 test: $(STAMP) mosquitto
-	$(PY) -m pytest -m "not slow"
+	@$(PY) -m pytest -m "not slow"; rc=$$?; \
+	  if [ $$rc -eq 5 ]; then echo "error: pytest collected no tests"; exit 1; fi; exit $$rc
 
 test-all: $(STAMP) mosquitto
 	$(PY) -m pytest

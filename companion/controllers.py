@@ -85,6 +85,10 @@ class STAController:
 
     def update(self, t_s: float, e: FloatArray, eps: FloatArray) -> ControlOutput:
         s = np.asarray(eps, dtype=float) + self.k0 * np.asarray(e, dtype=float)
+        if s.shape != (3,) or not np.all(np.isfinite(s)) or not math.isfinite(t_s):
+            # a bad input must not poison the integral state ν: zero command, state unchanged
+            zero = np.zeros(3)
+            return ControlOutput(t_s, zero, np.full(3, np.nan), True, s=None, nu=self.nu.copy())
         sign = np.sign(s)
         if self._t_prev is not None and t_s > self._t_prev:
             self.nu = self.nu - self.k2 * sign * (t_s - self._t_prev)
@@ -109,7 +113,9 @@ class PDController:
         pass
 
     def update(self, t_s: float, e: FloatArray, eps: FloatArray) -> ControlOutput:
-        raw = self.sign * (self.k0 * np.asarray(e, dtype=float) + self.k1 * np.asarray(eps, dtype=float))
+        raw = self.sign * (
+            self.k0 * np.asarray(e, dtype=float) + self.k1 * np.asarray(eps, dtype=float)
+        )
         u, sat = clamp_accel(raw, self.limits)
         return ControlOutput(t_s, u, raw, sat)
 

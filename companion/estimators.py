@@ -60,6 +60,10 @@ class FiniteDifference:
     would be a stale average)."""
 
     def __init__(self, max_gap_s: float = 0.5) -> None:
+        if not max_gap_s > 0 or not math.isfinite(max_gap_s):
+            raise ConfigError(
+                "estimator", f"fd max_gap_s must be a finite number > 0, got {max_gap_s!r}"
+            )
         self.max_gap_s = max_gap_s
         self.reset()
 
@@ -101,10 +105,15 @@ class LevantDifferentiator:
     with ``L`` a bound on |f̈| [1/s²] and (λ0, λ1) = (1.1, 1.5). Between samples the measurement
     is held and the equations are integrated with sub-steps of at most ``max_step_s``."""
 
-    def __init__(self, lipschitz: float = 2.0, lam0: float = 1.1, lam1: float = 1.5,
-                 max_step_s: float = 1e-3) -> None:
+    def __init__(
+        self, lipschitz: float = 2.0, lam0: float = 1.1, lam1: float = 1.5, max_step_s: float = 1e-3
+    ) -> None:
         if lipschitz <= 0 or lam0 <= 0 or lam1 <= 0 or max_step_s <= 0:
-            raise ConfigError("estimator", "levant parameters must be > 0")
+            raise ConfigError(
+                "estimator",
+                f"levant parameters must be > 0, got lipschitz={lipschitz!r}, lam0={lam0!r}, "
+                f"lam1={lam1!r}, max_step_s={max_step_s!r}",
+            )
         self.L = lipschitz
         self.lam0 = lam0
         self.lam1 = lam1
@@ -157,7 +166,9 @@ class KalmanRate:
 
     def __init__(self, q: float = 0.05, sigma: float = 0.0035) -> None:
         if q <= 0 or sigma <= 0:
-            raise ConfigError("estimator", "kalman q and sigma must be > 0")
+            raise ConfigError(
+                "estimator", f"kalman q and sigma must be > 0, got q={q!r}, sigma={sigma!r}"
+            )
         self.q = q
         self.r = sigma * sigma
         self.reset()
@@ -211,7 +222,9 @@ class KalmanRate:
         return True
 
 
-def estimator_factory(kind: str, params: Mapping[str, float] | None = None) -> Callable[[], RateEstimator]:
+def estimator_factory(
+    kind: str, params: Mapping[str, float] | None = None
+) -> Callable[[], RateEstimator]:
     """A zero-argument constructor for one neighbour's estimator of ``kind``."""
     p = dict(params or {})
     try:

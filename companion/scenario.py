@@ -220,7 +220,7 @@ def apply_overrides(raw: dict[str, Any], overrides: Sequence[str]) -> dict[str, 
             if isinstance(node, list):
                 try:
                     idx = int(part)
-                    node[idx]  # noqa: B018 - bounds check
+                    node[idx]
                 except (ValueError, IndexError):
                     raise ConfigError(
                         f"--set {key}", f"{part!r} is not an index of a list of {len(node)}"
@@ -280,7 +280,9 @@ def _gains(field: str, spec: Any, need_k2: bool) -> Gains:
     for grp in ("xy", "z"):
         g = _mapping(f"{field}.{grp}", spec.get(grp))
         if not g:
-            raise ConfigError(f"{field}.{grp}", "missing gains (k0, k1" + (", k2)" if need_k2 else ")"))
+            raise ConfigError(
+                f"{field}.{grp}", "missing gains (k0, k1" + (", k2)" if need_k2 else ")")
+            )
         k0 = _positive(f"{field}.{grp}.k0", g.get("k0"))
         k1 = _positive(f"{field}.{grp}.k1", g.get("k1"))
         k2 = _positive(f"{field}.{grp}.k2", g.get("k2")) if need_k2 else 0.0
@@ -309,14 +311,20 @@ def _edges(spec: Any, ids: Sequence[int]) -> tuple[tuple[int, int], ...]:
         try:
             arr = np.array(a, dtype=float)
         except (TypeError, ValueError):
-            raise ConfigError("graph.adjacency", f"must be a square matrix of 0/1, got {a!r}") from None
+            raise ConfigError(
+                "graph.adjacency", f"must be a square matrix of 0/1, got {a!r}"
+            ) from None
         n = len(ids)
         if arr.shape != (n, n):
             raise ConfigError(
                 "graph.adjacency", f"must be {n}×{n} (one row per agent), got shape {arr.shape}"
             )
-        if not np.all(np.isin(arr, (0.0, 1.0))):
-            raise ConfigError("graph.adjacency", "entries must be 0 or 1")
+        bad = np.argwhere(~np.isin(arr, (0.0, 1.0)))
+        if bad.size:
+            r0, c0 = (int(x) for x in bad[0])
+            raise ConfigError(
+                f"graph.adjacency[{r0}][{c0}]", f"entries must be 0 or 1, got {arr[r0, c0]!r}"
+            )
         for r in range(n):
             if arr[r, r] != 0:
                 raise ConfigError(f"graph.adjacency[{r}][{r}]", "self-loops are not allowed")
@@ -380,9 +388,11 @@ def parse_scenario(raw: Mapping[str, Any], check_formation: bool = True) -> Scen
         control_hz=_positive("rates.control_hz", rates_m.get("control_hz", 50.0)),
         sensing_hz=_positive("rates.sensing_hz", rates_m.get("sensing_hz", 50.0)),
     )
-    for k in ("control_hz", "sensing_hz"):
-        if getattr(rates, k) > rates.physics_hz:
-            raise ConfigError(f"rates.{k}", f"{getattr(rates, k)} exceeds physics_hz {rates.physics_hz}")
+    for rk in ("control_hz", "sensing_hz"):
+        if getattr(rates, rk) > rates.physics_hz:
+            raise ConfigError(
+                f"rates.{rk}", f"{getattr(rates, rk)} exceeds physics_hz {rates.physics_hz}"
+            )
 
     agents_raw = raw.get("agents")
     if not isinstance(agents_raw, list) or len(agents_raw) < 3:
@@ -418,7 +428,7 @@ def parse_scenario(raw: Mapping[str, Any], check_formation: bool = True) -> Scen
                 raise ConfigError(
                     f"agents[{c}].desired",
                     f"agent {ids[c]} has the same desired position as agent {ids[r]}: "
-                    f"{list(des[c])}",
+                    f"{list(agents[c].desired_m)}",
                 )
     init = np.array([a.initial_m for a in agents])
     for r in range(len(agents)):
@@ -426,7 +436,8 @@ def parse_scenario(raw: Mapping[str, Any], check_formation: bool = True) -> Scen
             if np.linalg.norm(init[r] - init[c]) < 1e-6:
                 raise ConfigError(
                     f"agents[{c}].initial",
-                    f"agent {ids[c]} starts at the same position as agent {ids[r]}",
+                    f"agent {ids[c]} starts at the same position as agent {ids[r]}: "
+                    f"{list(agents[c].initial_m)}",
                 )
     edges = _edges(raw.get("graph"), ids)
 
@@ -457,19 +468,24 @@ def parse_scenario(raw: Mapping[str, Any], check_formation: bool = True) -> Scen
     if ekind not in ESTIMATOR_KINDS:
         raise ConfigError("estimator.kind", f"must be one of {ESTIMATOR_KINDS}, got {ekind!r}")
     params = {k: _number(f"estimator.{k}", v) for k, v in est_m.items()}
+    from companion.estimators import estimator_factory
+
+    estimator_factory(ekind, params)  # raises ConfigError naming the bad parameter
     estimator = EstimatorConfig(ekind, params)
 
     dyn = _mapping("dynamics", raw.get("dynamics", {"kind": "ideal"}))
     if dyn.get("kind", "ideal") not in DYNAMICS_KINDS:
-        raise ConfigError("dynamics.kind", f"must be one of {DYNAMICS_KINDS}, got {dyn.get('kind')!r}")
+        raise ConfigError(
+            "dynamics.kind", f"must be one of {DYNAMICS_KINDS}, got {dyn.get('kind')!r}"
+        )
     spawn = raw.get("spawn", "airborne")
     if spawn not in SPAWN_KINDS:
         raise ConfigError("spawn", f"must be one of {SPAWN_KINDS}, got {spawn!r}")
 
     sensors = _mapping("sensors", raw.get("sensors"))
-    for k in ("noise_deg", "latency_s"):
-        if k in sensors:
-            _nonneg(f"sensors.{k}", sensors[k])
+    for sk in ("noise_deg", "latency_s"):
+        if sk in sensors:
+            _nonneg(f"sensors.{sk}", sensors[sk])
     if "dropout" in sensors:
         p = _nonneg("sensors.dropout", sensors["dropout"])
         if p >= 1:
@@ -479,13 +495,21 @@ def parse_scenario(raw: Mapping[str, Any], check_formation: bool = True) -> Scen
 
     dist = _mapping("disturbances", raw.get("disturbances"))
     for key, lst in dist.items():
-        if str(key) not in ("all", "followers") and _agent_id(f"disturbances.{key}", key) not in seen:
+        if (
+            str(key) not in ("all", "followers")
+            and _agent_id(f"disturbances.{key}", key) not in seen
+        ):
             raise ConfigError(f"disturbances.{key}", f"unknown agent id {key!r}")
         if not isinstance(lst, list):
-            raise ConfigError(f"disturbances.{key}", f"expected a list of disturbances, got {lst!r}")
+            raise ConfigError(
+                f"disturbances.{key}", f"expected a list of disturbances, got {lst!r}"
+            )
         for k, d in enumerate(lst):
             if not isinstance(d, Mapping) or "kind" not in d:
-                raise ConfigError(f"disturbances.{key}[{k}]", f"expected a mapping with 'kind', got {d!r}")
+                raise ConfigError(
+                    f"disturbances.{key}[{k}]", f"expected a mapping with 'kind', got {d!r}"
+                )
+            _check_disturbance(f"disturbances.{key}[{k}]", d)
 
     sc = Scenario(
         name=name,
@@ -506,12 +530,8 @@ def parse_scenario(raw: Mapping[str, Any], check_formation: bool = True) -> Scen
     )
     if check_formation:
         report = check_formation_report(sc)
-        if not report.rigid:
-            raise ConfigError(
-                "graph",
-                f"the desired formation is not infinitesimally bearing rigid: rank of the bearing "
-                f"rigidity matrix is {report.rank}, needs 3n-4 = {report.rank_needed}",
-            )
+        # Lemma 1 first: it is the iff condition for a unique target; a rigid formation with
+        # >= 2 leaders always passes it, so checking rigidity first would hide this message.
         if not report.lemma1:
             raise ConfigError(
                 "graph",
@@ -519,7 +539,25 @@ def parse_scenario(raw: Mapping[str, Any], check_formation: bool = True) -> Scen
                 f"eigenvalue {report.bff_eig_min:.3g}): the target formation is not unique "
                 "(Lemma 1)",
             )
+        if not report.rigid:
+            raise ConfigError(
+                "graph",
+                f"the desired formation is not infinitesimally bearing rigid: rank of the bearing "
+                f"rigidity matrix is {report.rank}, needs 3n-4 = {report.rank_needed}",
+            )
     return sc
+
+
+def _check_disturbance(fld: str, spec: Mapping[str, Any]) -> None:
+    """Validate one disturbance entry with the shim's own parser (it builds them at run time),
+    so that a bad kind or parameter is refused when the scenario loads, not mid-flight."""
+    from sitl_shim.disturbances import disturbance_from_spec
+    from sitl_shim.errors import ShimConfigError
+
+    try:
+        disturbance_from_spec(fld, spec)
+    except ShimConfigError as exc:
+        raise ConfigError(exc.field, str(exc).partition(": ")[2]) from None
 
 
 @dataclass(frozen=True)

@@ -11,7 +11,7 @@ Scenario form (``disturbance_from_spec``), one list per agent id, ``all`` or ``f
     {kind: step, t0_s: 30, accel: [..]}
     {kind: sinusoid, amplitude: [..], freq_hz: 0.2, phase_rad: 0, offset: [..]}
     {kind: gust, t0_s: 40, duration_s: 3, peak: [..]}          # 1 − cos gust
-    {kind: random, sigma: 0.2, bandwidth_hz: 0.5, seed: 7}      # band-limited, |a| ≤ 3 sigma
+    {kind: random, sigma: 0.2, bandwidth_hz: 0.5, seed: 7}      # band-limited, |a_axis| ≤ 4 sigma
 """
 
 from __future__ import annotations
@@ -137,7 +137,9 @@ def _num(fld: str, value: Any, positive: bool = False) -> float:
     except (TypeError, ValueError):
         raise ShimConfigError(fld, f"expected a number, got {value!r}") from None
     if not math.isfinite(x) or (positive and x <= 0):
-        raise ShimConfigError(fld, f"expected a {'positive ' if positive else ''}finite number, got {value!r}")
+        raise ShimConfigError(
+            fld, f"expected a {'positive ' if positive else ''}finite number, got {value!r}"
+        )
     return x
 
 
@@ -192,7 +194,9 @@ def disturbances_for(
         if not isinstance(lst, list):
             raise ShimConfigError(f"disturbances.{key}", f"expected a list, got {lst!r}")
         for k, d in enumerate(lst):
-            parts.append(disturbance_from_spec(f"disturbances.{key}[{k}]", d, seed * 1000 + agent_id))
+            parts.append(
+                disturbance_from_spec(f"disturbances.{key}[{k}]", d, seed * 1000 + agent_id)
+            )
     if not parts:
         return None
     return parts[0] if len(parts) == 1 else Sum(tuple(parts))
