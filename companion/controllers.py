@@ -43,7 +43,7 @@ def clamp_accel(u: FloatArray, limits: Limits) -> tuple[FloatArray, bool]:
     the norm to ``accel_max``. Returns the clamped vector and whether a clamp was active.
     Non-finite input gives a zero command (and counts as clamped)."""
     u = np.asarray(u, dtype=float)
-    if u.shape != (3,) or not np.all(np.isfinite(u)):
+    if u.shape != (3,) or not np.isfinite(u).all():
         return np.zeros(3), True
     out = u.copy()
     active = False
@@ -85,7 +85,7 @@ class STAController:
 
     def update(self, t_s: float, e: FloatArray, eps: FloatArray) -> ControlOutput:
         s = np.asarray(eps, dtype=float) + self.k0 * np.asarray(e, dtype=float)
-        if s.shape != (3,) or not np.all(np.isfinite(s)) or not math.isfinite(t_s):
+        if s.shape != (3,) or not np.isfinite(s).all() or not math.isfinite(t_s):
             # a bad input must not poison the integral state ν: zero command, state unchanged
             zero = np.zeros(3)
             return ControlOutput(t_s, zero, np.full(3, np.nan), True, s=None, nu=self.nu.copy())

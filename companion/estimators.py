@@ -44,7 +44,7 @@ class RateEstimator(Protocol):
 
 
 def _valid(t_s: float, g: FloatArray, t_prev: float | None) -> bool:
-    if not math.isfinite(t_s) or g.shape != (3,) or not np.all(np.isfinite(g)):
+    if not math.isfinite(t_s) or g.shape != (3,) or not np.isfinite(g).all():
         return False
     return t_prev is None or t_s > t_prev
 

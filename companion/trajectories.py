@@ -48,6 +48,18 @@ class PaperTrajectory:
         vy = 0.075 * math.cos(0.05 * t) + 0.075 * math.sin(2.0 * t)
         return np.array([vx, vy, 0.048])
 
+    def velocities(self, t_s: FloatArray) -> FloatArray:
+        """Vectorised ``velocity`` over an array of times, shape ``(k, 3)``."""
+        t = np.asarray(t_s, dtype=float)
+        vx = 0.03 + 0.075 * np.sin(0.05 * t)
+        if self.bumps:
+            b1 = (t > 20.0) & (t <= 24.0)
+            b2 = (t > 50.0) & (t <= 54.0)
+            vx = np.where(b1, vx - 0.012 + 0.012 * np.cos(np.pi * (t - 20.0) / 2.0), vx)
+            vx = np.where(b2, vx + 0.03 - 0.03 * np.cos(np.pi * (t - 50.0) / 2.0), vx)
+        vy = 0.075 * np.cos(0.05 * t) + 0.075 * np.sin(2.0 * t)
+        return np.stack([vx, vy, np.full_like(t, 0.048)], axis=1)
+
 
 @dataclass(frozen=True)
 class ConstantTrajectory:
@@ -142,6 +154,15 @@ def trajectory_from_spec(field: str, spec: Mapping[str, Any]) -> Trajectory:
     raise ConfigError(
         f"{field}.kind", f"unknown trajectory kind {kind!r} (paper, constant, sinusoid, waypoints)"
     )
+
+
+def velocities(traj: Trajectory, t_s: FloatArray) -> FloatArray:
+    """``traj.velocity`` at each time of ``t_s``, shape ``(k, 3)`` (vectorised when the kind
+    provides ``velocities``)."""
+    vec = getattr(traj, "velocities", None)
+    if vec is not None:
+        return np.asarray(vec(t_s), dtype=float)
+    return np.array([traj.velocity(float(t)) for t in np.asarray(t_s)]).reshape(-1, 3)
 
 
 def integrate_position(

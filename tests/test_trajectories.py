@@ -132,3 +132,15 @@ def test_spec_parsing_and_errors() -> None:
         assert shown in str(info.value)
     with pytest.raises(ConfigError, match="leader: expected a mapping"):
         trajectory_from_spec("leader", "paper")  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("bumps", [True, False])
+def test_vectorised_paper_velocities_match_scalar(bumps: bool) -> None:
+    """Guards the lab's vectorised leader integration: same values as the scalar formula,
+    including inside and at the edges of leader 1's bumps."""
+    from companion.trajectories import PaperTrajectory, velocities
+
+    tr = PaperTrajectory(bumps=bumps)
+    ts = np.concatenate([np.linspace(0.0, 100.0, 2001), [20.0, 24.0, 50.0, 54.0, 20.0001]])
+    scalar = np.array([tr.velocity(float(t)) for t in ts])
+    np.testing.assert_allclose(velocities(tr, ts), scalar, atol=1e-15)

@@ -18,6 +18,7 @@ from companion.estimators import estimator_factory
 from companion.follower import BearingFollower
 from companion.metrics import Summary, e_m_series, summarize
 from companion.scenario import Scenario
+from companion.trajectories import velocities
 from sitl_shim.bearing_noise import perturb
 from sitl_shim.disturbances import Disturbance, disturbances_for
 from sitl_shim.dynamics import double_integrator_step
@@ -159,12 +160,12 @@ def simulate(
             nxt = min(nxt, max(step + 1, int(round(pending[0][0] * rates.physics_hz)) + lat_steps))
         n_sub = nxt - step
         # leaders: velocity-commanded, midpoint rule at the physics step
+        t_mid = (np.arange(step, nxt) + 0.5) * dt
         for r, traj in zip(rows_l, leader_traj, strict=True):
             assert traj is not None
-            for s_ in range(n_sub):
-                vr = traj.velocity((step + s_ + 0.5) * dt)
-                p[r] += vr * dt
-            v[r] = vr
+            vr = velocities(traj, t_mid)
+            p[r] += vr.sum(axis=0) * dt
+            v[r] = vr[-1]
         pf, vf = p[fl], v[fl]
         if dist_k:
             for s_ in range(n_sub):
