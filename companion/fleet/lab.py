@@ -160,7 +160,7 @@ def simulate(
             nxt = min(nxt, max(step + 1, int(round(pending[0][0] * rates.physics_hz)) + lat_steps))
         n_sub = nxt - step
         # leaders: velocity-commanded, midpoint rule at the physics step
-        t_mid = (np.arange(step, nxt) + 0.5) * dt
+        t_mid = (np.arange(step, nxt, dtype=np.float64) + 0.5) * dt
         for r, traj in zip(rows_l, leader_traj, strict=True):
             assert traj is not None
             vr = velocities(traj, t_mid)
