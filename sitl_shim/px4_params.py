@@ -1,0 +1,204 @@
+"""PX4 parameters and the MAVLink PARAM protocol (pure).
+
+A ``ParamStore`` holds the PX4 parameters the shim's commander and dynamics read, with PX4's
+defaults, types and ranges, and answers PARAM_REQUEST_LIST, PARAM_REQUEST_READ (by name, or by
+index when ``param_index >= 0``) and PARAM_SET with PARAM_VALUE messages.
+
+Encoding as PX4 does (it advertises MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE): REAL32 values
+travel as the float itself; INT32 values travel as the four bytes of the int32 reinterpreted as
+a float (``encode_param_value`` / ``decode_param_value``). Parameters are indexed in
+alphabetical order, as PX4 lists them.
+
+PARAM_SET is refused (the PARAM_VALUE echo then carries the unchanged current value) when the
+name is unknown (no reply, as PX4), the type differs from the parameter's, the value is not
+finite, or it lies outside the documented range. PX4 itself does not enforce ranges over
+MAVLink; the shim does, so a companion that sets absurd values is caught in tests.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+from pymavlink.dialects.v20 import common as mavlink2
+
+from sitl_shim.errors import ShimConfigError
+
+MAV_PARAM_TYPE_INT32 = mavlink2.MAV_PARAM_TYPE_INT32  # 6
+MAV_PARAM_TYPE_REAL32 = mavlink2.MAV_PARAM_TYPE_REAL32  # 9
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    """One PX4 parameter: name (≤ 16 chars), MAVLink type, PX4 default, inclusive range."""
+
+    name: str
+    param_type: int
+    default: float
+    min_value: float
+    max_value: float
+    unit: str
+    description: str
+
+    @property
+    def is_int(self) -> bool:
+        return self.param_type == MAV_PARAM_TYPE_INT32
+
+
+def _f(name: str, default: float, lo: float, hi: float, unit: str, desc: str) -> ParamSpec:
+    return ParamSpec(name, MAV_PARAM_TYPE_REAL32, default, lo, hi, unit, desc)
+
+
+def _i(name: str, default: int, lo: int, hi: int, unit: str, desc: str) -> ParamSpec:
+    return ParamSpec(name, MAV_PARAM_TYPE_INT32, float(default), float(lo), float(hi), unit, desc)
+
+
+# PX4 v1.16 defaults and ranges (parameter reference, docs.px4.io).
+PX4_PARAMS: tuple[ParamSpec, ...] = (
+    _f("COM_DISARM_LAND", 2.0, -1.0, 20.0, "s", "auto-disarm delay after landing (<=0 off)"),
+    _f("COM_DISARM_PRFLT", 10.0, -1.0, 20.0, "s", "auto-disarm if no takeoff after arming"),
+    _f("COM_OF_LOSS_T", 1.0, 0.0, 60.0, "s", "offboard loss timeout"),
+    _i(
+        "COM_OBL_RC_ACT", 0, 0, 7, "",
+        "offboard loss action: 0 Position, 1 Altitude, 2 Manual, 3 Return, 4 Land, 5 Hold, "
+        "6 Terminate, 7 Disarm",
+    ),
+    _i("MAV_SYS_ID", 1, 1, 250, "", "MAVLink system id"),
+    _f("MIS_TAKEOFF_ALT", 2.5, 0.0, 80.0, "m", "takeoff altitude above home"),
+    _f("MPC_ACC_DOWN_MAX", 3.0, 2.0, 15.0, "m/s^2", "max downward acceleration"),
+    _f("MPC_ACC_HOR", 3.0, 2.0, 15.0, "m/s^2", "horizontal acceleration in auto modes"),
+    _f("MPC_ACC_UP_MAX", 4.0, 2.0, 15.0, "m/s^2", "max upward acceleration"),
+    _f("MPC_LAND_SPEED", 0.7, 0.6, 3.0, "m/s", "landing descent speed"),
+    _f("MPC_THR_HOVER", 0.5, 0.1, 0.8, "", "hover thrust"),
+    _f("MPC_TILTMAX_AIR", 45.0, 20.0, 89.0, "deg", "max tilt in air"),
+    _f("MPC_TKO_SPEED", 1.5, 1.0, 5.0, "m/s", "takeoff climb rate"),
+    _f("MPC_XY_P", 0.95, 0.0, 2.0, "1/s", "horizontal position P gain"),
+    _f("MPC_XY_VEL_I_ACC", 0.4, 0.0, 60.0, "1/s^2", "horizontal velocity I gain"),
+    _f("MPC_XY_VEL_MAX", 12.0, 0.0, 20.0, "m/s", "max horizontal velocity"),
+    _f("MPC_XY_VEL_P_ACC", 1.8, 1.2, 5.0, "1/s", "horizontal velocity P gain"),
+    _f("MPC_YAWRAUTO_MAX", 45.0, 0.0, 360.0, "deg/s", "max yaw rate in auto modes"),
+    _f("MPC_Z_P", 1.0, 0.0, 1.5, "1/s", "vertical position P gain"),
+    _f("MPC_Z_VEL_I_ACC", 2.0, 0.2, 3.0, "1/s^2", "vertical velocity I gain"),
+    _f("MPC_Z_VEL_MAX_DN", 1.5, 0.5, 4.0, "m/s", "max descent velocity"),
+    _f("MPC_Z_VEL_MAX_UP", 3.0, 0.5, 8.0, "m/s", "max ascent velocity"),
+    _f("MPC_Z_VEL_P_ACC", 4.0, 2.0, 15.0, "1/s", "vertical velocity P gain"),
+    _f("RTL_RETURN_ALT", 60.0, 0.0, 150.0, "m", "return altitude (shim: unused, no climb)"),
+)
+
+_SPECS: dict[str, ParamSpec] = {p.name: p for p in sorted(PX4_PARAMS, key=lambda p: p.name)}
+_NAMES: tuple[str, ...] = tuple(_SPECS)
+
+
+def encode_param_value(value: float, param_type: int) -> float:
+    """The float that carries ``value`` in PARAM_VALUE/PARAM_SET (PX4 bytewise encoding)."""
+    if param_type == MAV_PARAM_TYPE_INT32:
+        return float(struct.unpack("<f", struct.pack("<i", int(value)))[0])
+    return float(value)
+
+
+def decode_param_value(wire: float, param_type: int) -> float:
+    """Inverse of ``encode_param_value``."""
+    if param_type == MAV_PARAM_TYPE_INT32:
+        return float(struct.unpack("<i", struct.pack("<f", float(wire)))[0])
+    return float(wire)
+
+
+def _param_id(raw: Any) -> str:
+    if isinstance(raw, bytes):
+        raw = raw.split(b"\x00", 1)[0].decode("ascii", errors="replace")
+    return str(raw).split("\x00", 1)[0].strip()
+
+
+class ParamStore:
+    """The parameter table of one vehicle. ``get`` returns floats (ints as whole floats)."""
+
+    def __init__(self, overrides: Mapping[str, float] | None = None) -> None:
+        self._values: dict[str, float] = {n: s.default for n, s in _SPECS.items()}
+        for name, value in (overrides or {}).items():
+            err = self.validate(name, value)
+            if err is not None:
+                raise ShimConfigError(f"params.{name}", err)
+            self._values[name] = float(value)
+
+    @staticmethod
+    def spec(name: str) -> ParamSpec | None:
+        return _SPECS.get(name)
+
+    @staticmethod
+    def validate(name: str, value: Any) -> str | None:
+        """None when ``value`` is acceptable for ``name``, else why not."""
+        spec = _SPECS.get(name)
+        if spec is None:
+            return f"unknown parameter {name!r}"
+        try:
+            x = float(value)
+        except (TypeError, ValueError):
+            return f"expected a number, got {value!r}"
+        if not math.isfinite(x):
+            return f"expected a finite number, got {value!r}"
+        if spec.is_int and x != int(x):
+            return f"expected an integer, got {value!r}"
+        if not spec.min_value <= x <= spec.max_value:
+            return f"{x:g} outside [{spec.min_value:g}, {spec.max_value:g}] {spec.unit}".rstrip()
+        return None
+
+    def get(self, name: str) -> float:
+        return self._values[name]
+
+    def set(self, name: str, value: float) -> str | None:
+        """Set a value; returns None on success, else the reason it was refused (unchanged)."""
+        err = self.validate(name, value)
+        if err is None:
+            self._values[name] = float(value)
+        return err
+
+    def as_dict(self) -> dict[str, float]:
+        return dict(self._values)
+
+    # -- MAVLink -----------------------------------------------------------------------------
+
+    def param_value_msg(self, name: str) -> mavlink2.MAVLink_param_value_message:
+        spec = _SPECS[name]
+        return mavlink2.MAVLink_param_value_message(
+            name.encode("ascii"),
+            encode_param_value(self._values[name], spec.param_type),
+            spec.param_type,
+            len(_NAMES),
+            _NAMES.index(name),
+        )
+
+    def handle(self, msg: Any, stats: dict[str, int] | None = None) -> list[Any]:
+        """Replies to one PARAM_* message (other messages: no reply). Never raises."""
+        stats = stats if stats is not None else {}
+        mtype = msg.get_type()
+        if mtype == "PARAM_REQUEST_LIST":
+            return [self.param_value_msg(n) for n in _NAMES]
+        if mtype == "PARAM_REQUEST_READ":
+            idx = int(msg.param_index)
+            if idx >= 0:
+                if idx < len(_NAMES):
+                    return [self.param_value_msg(_NAMES[idx])]
+                stats["param_unknown"] = stats.get("param_unknown", 0) + 1
+                return []
+            name = _param_id(msg.param_id)
+            if name in _SPECS:
+                return [self.param_value_msg(name)]
+            stats["param_unknown"] = stats.get("param_unknown", 0) + 1
+            return []
+        if mtype == "PARAM_SET":
+            name = _param_id(msg.param_id)
+            spec = _SPECS.get(name)
+            if spec is None:
+                stats["param_unknown"] = stats.get("param_unknown", 0) + 1
+                return []
+            if int(msg.param_type) != spec.param_type:
+                stats["param_type_mismatch"] = stats.get("param_type_mismatch", 0) + 1
+                return [self.param_value_msg(name)]
+            value = decode_param_value(float(msg.param_value), spec.param_type)
+            if self.set(name, value) is not None:
+                stats["param_refused"] = stats.get("param_refused", 0) + 1
+            return [self.param_value_msg(name)]
+        return []

@@ -1,0 +1,866 @@
+"""One emulated PX4 flight controller as seen over MAVLink (pure: messages in, messages out;
+time is passed in, no sockets, no clock reads).
+
+``Vehicle.handle(msg, now_s)`` takes any pymavlink message object (unknown or bad data
+included, never raises) and returns the replies; ``step(now_s, dt_s)`` advances the commander
+timers and the physics; ``telemetry_due(now_s)`` returns the streams whose interval elapsed, at
+PX4's onboard-link default rates (changeable with SET_MESSAGE_INTERVAL); ``snapshot()`` is the
+ground truth (ENU, SI).
+
+Frames: the vehicle state is ENU [m, m/s, m/s²]; MAVLink is NED, converted here only
+(``ned = (y_enu, x_enu, -z_enu)``). Yaw is NED (0 = north, positive towards east).
+``time_boot_ms = round(now_s * 1000)``, ``time_usec = round(now_s * 1e6)``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from pymavlink.dialects.v20 import common as mavlink2
+from pymavlink.dialects.v20.common import MAVLink_message
+
+from sitl_shim import px4_modes
+from sitl_shim.commander import (
+    AutoDisarm,
+    CommanderState,
+    Ev,
+    Event,
+    Facts,
+    Result,
+    failsafe_wants_disarm,
+    failsafe_wants_terminate,
+    nav_state,
+    transition,
+)
+from sitl_shim.disturbances import Disturbance
+from sitl_shim.errors import ShimConfigError
+from sitl_shim.px4_modes import NavState
+from sitl_shim.px4_params import ParamStore
+from sitl_shim.quadrotor import (
+    G_M_S2,
+    IdealModel,
+    Limits,
+    Model,
+    QuadrotorModel,
+    QuadrotorParams,
+    Reference,
+)
+
+FloatArray = NDArray[np.float64]
+
+COMPID = 1
+FORCE_MAGIC = 21196
+# offboard entry needs a stream faster than 2 Hz: two setpoints at most this far apart, the
+# latest at most this old
+STREAM_MAX_GAP_S = 0.5
+LAND_DETECT_S = 0.5  # [s] on the ground this long → landed (PX4's detector takes ~0.3–1 s)
+TAKEOFF_ACCEPT_M = 0.15  # [m] altitude error at which AUTO.TAKEOFF is complete
+RTL_ACCEPT_M = 0.3  # [m] horizontal distance to home at which RTL starts descending
+RTL_CRUISE_M_S = 5.0  # [m/s] MPC_XY_CRUISE
+LIMIT_POS_M = 1e5
+LIMIT_VEL_M_S = 100.0
+LIMIT_ACC_M_S2 = 100.0
+LIMIT_YAW_RATE_RAD_S = 100.0
+
+# SET_POSITION_TARGET type_mask bits
+_X, _Y, _Z, _VX, _VY, _VZ, _AX, _AY, _AZ = (1 << i for i in range(9))
+_FORCE, _YAW_IGN, _YAW_RATE_IGN = 512, 1024, 2048
+FRAME_LOCAL_NED = mavlink2.MAV_FRAME_LOCAL_NED  # 1
+FRAME_BODY_NED = mavlink2.MAV_FRAME_BODY_NED  # 8
+
+# default stream rates of PX4's onboard link [Hz]
+DEFAULT_RATES_HZ: dict[int, float] = {
+    mavlink2.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
+    mavlink2.MAVLINK_MSG_ID_ATTITUDE: 100.0,
+    mavlink2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 50.0,
+    mavlink2.MAVLINK_MSG_ID_HIGHRES_IMU: 50.0,
+    mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 30.0,
+    mavlink2.MAVLINK_MSG_ID_ODOMETRY: 30.0,
+    mavlink2.MAVLINK_MSG_ID_SYS_STATUS: 5.0,
+    mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 5.0,
+    mavlink2.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: 50.0,
+    mavlink2.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0,
+    mavlink2.MAVLINK_MSG_ID_TIMESYNC: 10.0,
+    mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 5.0,
+    mavlink2.MAVLINK_MSG_ID_HOME_POSITION: 0.5,
+}
+
+# PX4 SITL's default home (Zurich), for GLOBAL_POSITION_INT / HOME_POSITION
+HOME_LAT_DEG, HOME_LON_DEG, HOME_ALT_M = 47.397742, 8.545594, 488.0
+_M_PER_DEG_LAT = 111_320.0
+
+
+def enu_to_ned(v: FloatArray) -> FloatArray:
+    return np.array([v[1], v[0], -v[2]], dtype=float)
+
+
+def ned_to_enu(v: FloatArray) -> FloatArray:
+    return np.array([v[1], v[0], -v[2]], dtype=float)
+
+
+def _nan3() -> FloatArray:
+    return np.full(3, math.nan)
+
+
+@dataclass(frozen=True)
+class VehicleState:
+    """Ground truth of one vehicle (ENU, SI units)."""
+
+    t_s: float
+    pos_enu_m: FloatArray
+    vel_enu_m_s: FloatArray
+    acc_enu_m_s2: FloatArray
+    cmd_accel_enu_m_s2: FloatArray  # NaN×3 when the active setpoint is not acceleration
+    cmd_vel_enu_m_s: FloatArray  # NaN×3 when no velocity setpoint
+    dist_enu_m_s2: FloatArray
+    custom_mode: int
+    mode_name: str
+    armed: bool
+    landed: bool
+    in_offboard: bool
+    last_setpoint_time_boot_ms: int | None
+    roll_rad: float = 0.0
+    pitch_rad: float = 0.0
+    yaw_rad: float = 0.0
+
+
+@dataclass(frozen=True)
+class Setpoint:
+    """A validated offboard setpoint, ENU (NaN = ignored axis); yaw NED [rad] or None."""
+
+    pos_enu_m: FloatArray
+    vel_enu_m_s: FloatArray
+    acc_enu_m_s2: FloatArray
+    yaw_rad: float | None
+    yaw_rate_rad_s: float | None
+    time_boot_ms: int
+    type_mask: int
+    frame: int
+
+    @property
+    def is_accel_only(self) -> bool:
+        return bool(
+            np.isfinite(self.acc_enu_m_s2).any()
+            and not np.isfinite(self.pos_enu_m).any()
+            and not np.isfinite(self.vel_enu_m_s).any()
+        )
+
+
+def _finite(*xs: float) -> bool:
+    return all(math.isfinite(x) for x in xs)
+
+
+class Vehicle:
+    """One PX4-like vehicle: commander, parameters, offboard setpoints, dynamics, telemetry."""
+
+    def __init__(
+        self,
+        instance: int,
+        initial_enu_m: Any,
+        *,
+        airborne: bool,
+        dynamics: str = "ideal",
+        quad_params: QuadrotorParams | None = None,
+        disturbance: Disturbance | None = None,
+        params: Mapping[str, float] | None = None,
+        yaw_rad: float = 0.0,
+    ) -> None:
+        if isinstance(instance, bool) or not isinstance(instance, int) or not 0 <= instance < 250:
+            raise ShimConfigError("instance", f"expected an integer in [0, 250), got {instance!r}")
+        try:
+            p0 = np.array(initial_enu_m, dtype=float).reshape(3)
+        except (TypeError, ValueError):
+            raise ShimConfigError(
+                "initial_enu_m", f"expected 3 numbers, got {initial_enu_m!r}"
+            ) from None
+        if not np.isfinite(p0).all():
+            raise ShimConfigError(
+                "initial_enu_m", f"expected finite numbers, got {initial_enu_m!r}"
+            )
+        if dynamics not in ("ideal", "quadrotor"):
+            raise ShimConfigError("dynamics", f"expected 'ideal' or 'quadrotor', got {dynamics!r}")
+        self.instance = instance
+        self.sysid = instance + 1
+        self.compid = COMPID
+        merged = {"MAV_SYS_ID": float(self.sysid), **dict(params or {})}
+        self.params = ParamStore(merged)
+        self.dynamics = dynamics
+        self.disturbance = disturbance
+        self.stats: dict[str, int] = {}
+        start = p0.copy() if airborne else np.array([p0[0], p0[1], 0.0])
+        self.home_enu_m = np.array([p0[0], p0[1], 0.0])
+        self.model: Model = (
+            IdealModel(start, yaw_rad)
+            if dynamics == "ideal"
+            else QuadrotorModel(start, quad_params, yaw_rad)
+        )
+        self.cmdr = CommanderState(armed=airborne)
+        self.autodisarm = AutoDisarm(flown=airborne)
+        self.landed = not airborne
+        self._ground_since_s: float | None = None if airborne else 0.0
+        self.setpoint: Setpoint | None = None
+        self._sp_times: deque[float] = deque(maxlen=2)
+        self.t_s = 0.0
+        self.nav = nav_state(self.cmdr, self._facts(0.0))
+        self._hold_enu_m = start.copy()
+        self._land_xy_m = start[:2].copy()
+        self._takeoff_alt_m = start[2]
+        self._rtl_descending = False
+        self._dist = np.zeros(3)
+        self._yaw_target: float | None = None
+        self._intervals_s: dict[int, float] = {k: 1.0 / v for k, v in DEFAULT_RATES_HZ.items()}
+        self._next_due_s: dict[int, float] = {k: 0.0 for k in DEFAULT_RATES_HZ}
+        self._prev_att = (0.0, 0.0, yaw_rad)
+        self._rates = (0.0, 0.0, 0.0)
+
+    # -- facts and mode ----------------------------------------------------------------------
+
+    def _count(self, key: str) -> None:
+        self.stats[key] = self.stats.get(key, 0) + 1
+
+    def stream_ok(self, now_s: float) -> bool:
+        """Setpoints arrive at > 2 Hz: the last two at most STREAM_MAX_GAP_S apart, the latest at
+        most that old."""
+        if len(self._sp_times) < 2:
+            return False
+        prev, last = self._sp_times[0], self._sp_times[1]
+        return now_s - last <= STREAM_MAX_GAP_S and last - prev <= STREAM_MAX_GAP_S
+
+    def offboard_lost(self, now_s: float) -> bool:
+        if not self._sp_times:
+            return True
+        return now_s - self._sp_times[-1] > self.params.get("COM_OF_LOSS_T")
+
+    def _facts(self, now_s: float) -> Facts:
+        return Facts(
+            landed=self.landed,
+            offboard_stream=self.stream_ok(now_s),
+            offboard_lost=self.offboard_lost(now_s),
+            obl_action=int(self.params.get("COM_OBL_RC_ACT")),
+        )
+
+    def _event(self, kind: Ev, now_s: float, mode: NavState | None = None) -> Result:
+        self.cmdr, result, _ = transition(self.cmdr, Event(kind, mode), self._facts(now_s))
+        self._update_nav(now_s)
+        return result
+
+    def _update_nav(self, now_s: float) -> None:
+        facts = self._facts(now_s)
+        if failsafe_wants_disarm(self.cmdr, facts):
+            self.cmdr, _, _ = transition(self.cmdr, Event(Ev.FORCE_DISARM), facts)
+            self._count("failsafe_disarm")
+        if failsafe_wants_terminate(self.cmdr, facts) and not self.cmdr.terminated:
+            self.cmdr = CommanderState(
+                armed=self.cmdr.armed, intended=NavState.TERMINATION,
+                after_disarm=NavState.TERMINATION, terminated=True,
+            )
+            self._count("failsafe_terminate")
+        nav = nav_state(self.cmdr, facts)
+        if nav != self.nav:
+            self._enter(nav)
+            if self.cmdr.armed and nav != self.cmdr.intended:
+                self._count("failsafe")
+        self.nav = nav
+
+    def _enter(self, nav: NavState) -> None:
+        p = self.model.pos_enu_m
+        if nav == NavState.AUTO_LOITER:
+            self._hold_enu_m = p.copy()
+        elif nav in (NavState.AUTO_LAND, NavState.DESCEND):
+            self._land_xy_m = p[:2].copy()
+        elif nav == NavState.AUTO_TAKEOFF:
+            self._land_xy_m = p[:2].copy()
+            self._takeoff_alt_m = max(
+                p[2], self.home_enu_m[2] + self.params.get("MIS_TAKEOFF_ALT")
+            )
+        elif nav == NavState.AUTO_RTL:
+            self._rtl_descending = False
+            self._hold_enu_m = p.copy()
+        if isinstance(self.model, QuadrotorModel) and nav != NavState.OFFBOARD:
+            self.model.reset_integrator()
+
+    # -- MAVLink in ----------------------------------------------------------------------------
+
+    def handle(self, msg: Any, now_s: float) -> list[MAVLink_message]:
+        """Replies to one received message; never raises (errors are counted in ``stats``)."""
+        try:
+            return self._handle(msg, float(now_s))
+        except Exception:  # bad input must never stop the shim
+            self._count("handler_error")
+            return []
+
+    def _handle(self, msg: Any, now_s: float) -> list[MAVLink_message]:
+        mtype = msg.get_type()
+        if mtype == "BAD_DATA" or mtype.startswith("UNKNOWN"):
+            self._count("bad_data" if mtype == "BAD_DATA" else "unknown_msg")
+            return []
+        if mtype == "SET_POSITION_TARGET_LOCAL_NED":
+            self._handle_setpoint(msg, now_s)
+            return []
+        if mtype in ("COMMAND_LONG", "COMMAND_INT"):
+            return self._handle_command(msg, now_s)
+        if mtype in ("PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET"):
+            tgt = int(msg.target_system)
+            if tgt not in (0, self.sysid):
+                self._count("wrong_target")
+                return []
+            return list(self.params.handle(msg, self.stats))
+        if mtype == "TIMESYNC":
+            if int(msg.tc1) == 0:
+                return [mavlink2.MAVLink_timesync_message(round(now_s * 1e9), int(msg.ts1))]
+            return []
+        if mtype in ("HEARTBEAT", "SYSTEM_TIME", "COMMAND_ACK"):
+            return []
+        self._count("unhandled_msg")
+        return []
+
+    def _ack(self, msg: Any, command: int, result: Result) -> MAVLink_message:
+        return mavlink2.MAVLink_command_ack_message(
+            command, int(result), 0, 0, msg.get_srcSystem(), msg.get_srcComponent()
+        )
+
+    def _handle_command(self, msg: Any, now_s: float) -> list[MAVLink_message]:
+        tgt_sys, tgt_comp = int(msg.target_system), int(msg.target_component)
+        if tgt_sys not in (0, self.sysid) or tgt_comp not in (0, self.compid):
+            self._count("wrong_target")
+            return []
+        cmd = int(msg.command)
+        p = [float(msg.param1), float(msg.param2), float(msg.param3), float(msg.param4)]
+        if msg.get_type() == "COMMAND_LONG":
+            p += [float(msg.param5), float(msg.param6), float(msg.param7)]
+        else:
+            p += [float(msg.x), float(msg.y), float(msg.z)]
+        self._count(f"cmd_{cmd}")
+        if cmd == mavlink2.MAV_CMD_COMPONENT_ARM_DISARM:
+            return [self._ack(msg, cmd, self._cmd_arm(p, now_s))]
+        if cmd == mavlink2.MAV_CMD_DO_SET_MODE:
+            return [self._ack(msg, cmd, self._cmd_set_mode(p, now_s))]
+        if cmd == mavlink2.MAV_CMD_NAV_TAKEOFF:
+            return [self._ack(msg, cmd, self._event(Ev.SET_MODE, now_s, NavState.AUTO_TAKEOFF))]
+        if cmd == mavlink2.MAV_CMD_NAV_LAND:
+            return [self._ack(msg, cmd, self._event(Ev.SET_MODE, now_s, NavState.AUTO_LAND))]
+        if cmd == mavlink2.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+            return [self._ack(msg, cmd, self._event(Ev.SET_MODE, now_s, NavState.AUTO_RTL))]
+        if cmd == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL:
+            return [self._ack(msg, cmd, self._cmd_set_interval(p, now_s))]
+        if cmd == mavlink2.MAV_CMD_GET_MESSAGE_INTERVAL:
+            return self._cmd_get_interval(msg, p)
+        if cmd == mavlink2.MAV_CMD_REQUEST_MESSAGE:
+            return self._cmd_request_message(msg, cmd, p[0], now_s)
+        if cmd == mavlink2.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+            return self._cmd_request_message(
+                msg, cmd, float(mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION), now_s
+            )
+        if cmd == mavlink2.MAV_CMD_GET_HOME_POSITION:
+            return self._cmd_request_message(
+                msg, cmd, float(mavlink2.MAVLINK_MSG_ID_HOME_POSITION), now_s
+            )
+        self._count("cmd_unsupported")
+        return [self._ack(msg, cmd, Result.UNSUPPORTED)]
+
+    def _cmd_arm(self, p: list[float], now_s: float) -> Result:
+        if not _finite(p[0]):
+            self._count("cmd_non_finite")
+            return Result.DENIED
+        action = round(p[0])
+        if action not in (0, 1):
+            return Result.UNSUPPORTED  # PX4: "Unsupported ARM_DISARM param"
+        forced = _finite(p[1]) and round(p[1]) == FORCE_MAGIC
+        if action == 1:
+            return self._event(Ev.ARM, now_s)  # checks run even when forced (from MAVLink)
+        return self._event(Ev.FORCE_DISARM if forced else Ev.DISARM, now_s)
+
+    def _cmd_set_mode(self, p: list[float], now_s: float) -> Result:
+        if not _finite(p[0], p[1], p[2]):
+            self._count("cmd_non_finite")
+            return Result.DENIED
+        base, main, sub = int(p[0]) & 0xFF, int(p[1]) & 0xFF, int(p[2]) & 0xFF
+        target = px4_modes.nav_state_from_set_mode(base, main, sub)
+        if (
+            target is None
+            and base & px4_modes.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+            and main == px4_modes.MAIN_AUTO
+        ):
+            return Result.TEMPORARILY_REJECTED  # "Unsupported auto mode"
+        return self._event(Ev.SET_MODE, now_s, target)
+
+    def _cmd_set_interval(self, p: list[float], now_s: float) -> Result:
+        if not _finite(p[0], p[1]):
+            self._count("cmd_non_finite")
+            return Result.DENIED
+        msg_id, interval_us = int(round(p[0])), p[1]
+        if msg_id not in DEFAULT_RATES_HZ:
+            return Result.FAILED  # PX4: no such stream
+        if interval_us < 0:
+            self._intervals_s[msg_id] = math.inf
+        elif interval_us == 0:
+            self._intervals_s[msg_id] = 1.0 / DEFAULT_RATES_HZ[msg_id]
+        else:
+            self._intervals_s[msg_id] = max(interval_us * 1e-6, 1e-3)
+        self._next_due_s[msg_id] = now_s
+        return Result.ACCEPTED
+
+    def _cmd_get_interval(self, msg: Any, p: list[float]) -> list[MAVLink_message]:
+        cmd = mavlink2.MAV_CMD_GET_MESSAGE_INTERVAL
+        if not _finite(p[0]) or int(round(p[0])) not in DEFAULT_RATES_HZ:
+            return [self._ack(msg, cmd, Result.FAILED)]
+        mid = int(round(p[0]))
+        iv = self._intervals_s[mid]
+        us = -1 if math.isinf(iv) else round(iv * 1e6)
+        return [
+            mavlink2.MAVLink_message_interval_message(mid, us),
+            self._ack(msg, cmd, Result.ACCEPTED),
+        ]
+
+    def _cmd_request_message(
+        self, msg: Any, cmd: int, msg_id_f: float, now_s: float
+    ) -> list[MAVLink_message]:
+        if not _finite(msg_id_f):
+            self._count("cmd_non_finite")
+            return [self._ack(msg, cmd, Result.DENIED)]
+        built = self.build(int(round(msg_id_f)), now_s)
+        if built is None:
+            return [self._ack(msg, cmd, Result.DENIED)]
+        return [built, self._ack(msg, cmd, Result.ACCEPTED)]
+
+    def _handle_setpoint(self, msg: Any, now_s: float) -> None:
+        if int(msg.target_system) not in (0, self.sysid) or int(msg.target_component) not in (
+            0,
+            self.compid,
+        ):
+            self._count("sp_wrong_target")
+            return
+        sp = self._parse_setpoint(msg)
+        if sp is None:
+            return
+        self.setpoint = sp
+        self._sp_times.append(now_s)
+        self._count("sp_accepted")
+        self._update_nav(now_s)
+
+    def _reject(self, reason: str) -> None:
+        self._count(f"sp_rejected_{reason}")
+
+    def _parse_setpoint(self, msg: Any) -> Setpoint | None:
+        frame, mask = int(msg.coordinate_frame), int(msg.type_mask)
+        if frame not in (FRAME_LOCAL_NED, FRAME_BODY_NED):
+            self._reject("frame")
+            return None
+        if mask & _FORCE:
+            self._reject("force")
+            return None
+        pos_used = [not mask & b for b in (_X, _Y, _Z)]
+        vel_used = [not mask & b for b in (_VX, _VY, _VZ)]
+        acc_used = [not mask & b for b in (_AX, _AY, _AZ)]
+        yaw_used, yaw_rate_used = not mask & _YAW_IGN, not mask & _YAW_RATE_IGN
+        if not any(pos_used + vel_used + acc_used):
+            self._reject("empty")
+            return None
+        raw_p = [float(msg.x), float(msg.y), float(msg.z)]
+        raw_v = [float(msg.vx), float(msg.vy), float(msg.vz)]
+        raw_a = [float(msg.afx), float(msg.afy), float(msg.afz)]
+        for used, vals, lim in (
+            (pos_used, raw_p, LIMIT_POS_M),
+            (vel_used, raw_v, LIMIT_VEL_M_S),
+            (acc_used, raw_a, LIMIT_ACC_M_S2),
+        ):
+            for u, x in zip(used, vals, strict=True):
+                if u and not math.isfinite(x):
+                    self._reject("non_finite")
+                    return None
+                if u and abs(x) > lim:
+                    self._reject("absurd")
+                    return None
+        yaw = float(msg.yaw) if yaw_used else None
+        yaw_rate = float(msg.yaw_rate) if yaw_rate_used else None
+        if yaw is not None and (not math.isfinite(yaw) or abs(yaw) > 4 * math.pi):
+            self._reject("non_finite" if not math.isfinite(yaw) else "absurd")
+            return None
+        if yaw_rate is not None and (
+            not math.isfinite(yaw_rate) or abs(yaw_rate) > LIMIT_YAW_RATE_RAD_S
+        ):
+            self._reject("non_finite" if not math.isfinite(yaw_rate) else "absurd")
+            return None
+        p_ned = np.array([x if u else math.nan for u, x in zip(pos_used, raw_p, strict=True)])
+        v_ned = np.array([x if u else math.nan for u, x in zip(vel_used, raw_v, strict=True)])
+        a_ned = np.array([x if u else math.nan for u, x in zip(acc_used, raw_a, strict=True)])
+        if frame == FRAME_BODY_NED:
+            # MAV_FRAME_BODY_NED: positions as LOCAL_NED, velocity/acceleration rotated by yaw
+            if vel_used[0] != vel_used[1] or acc_used[0] != acc_used[1]:
+                self._reject("body_partial_xy")
+                return None
+            c, s = math.cos(self.model.yaw_rad), math.sin(self.model.yaw_rad)
+            for vec in (v_ned, a_ned):
+                if np.isfinite(vec[0]):
+                    vec[0], vec[1] = c * vec[0] - s * vec[1], s * vec[0] + c * vec[1]
+        tbm = int(msg.time_boot_ms)
+        return Setpoint(
+            ned_to_enu(p_ned), ned_to_enu(v_ned), ned_to_enu(a_ned), yaw, yaw_rate, tbm, mask, frame
+        )
+
+    # -- physics -------------------------------------------------------------------------------
+
+    def _limits(self) -> Limits:
+        g = self.params.get
+        return Limits(
+            acc_up_max_m_s2=g("MPC_ACC_UP_MAX"),
+            acc_down_max_m_s2=g("MPC_ACC_DOWN_MAX"),
+            tilt_max_rad=math.radians(g("MPC_TILTMAX_AIR")),
+            xy_vel_max_m_s=g("MPC_XY_VEL_MAX"),
+            z_vel_up_max_m_s=g("MPC_Z_VEL_MAX_UP"),
+            z_vel_dn_max_m_s=g("MPC_Z_VEL_MAX_DN"),
+            xy_p_per_s=g("MPC_XY_P"),
+            z_p_per_s=g("MPC_Z_P"),
+            xy_vel_p_per_s=g("MPC_XY_VEL_P_ACC"),
+            xy_vel_i_per_s2=g("MPC_XY_VEL_I_ACC"),
+            z_vel_p_per_s=g("MPC_Z_VEL_P_ACC"),
+            z_vel_i_per_s2=g("MPC_Z_VEL_I_ACC"),
+        )
+
+    def _reference(self) -> Reference | None:
+        """What the flight controller tracks in the current mode; None = stay on the ground."""
+        p = self.model.pos_enu_m
+        nav = self.nav
+        motors_on = self.cmdr.armed and nav != NavState.TERMINATION
+        if not motors_on:
+            return None if self.landed else Reference(motors_off=True)
+        if nav == NavState.OFFBOARD and self.setpoint is not None:
+            sp = self.setpoint
+            return Reference(sp.pos_enu_m, sp.vel_enu_m_s, sp.acc_enu_m_s2)
+        if self.landed and nav != NavState.AUTO_TAKEOFF:
+            return None  # Hold/Land/RTL on the ground: idle
+        if nav == NavState.AUTO_TAKEOFF:
+            tgt = np.array([self._land_xy_m[0], self._land_xy_m[1], self._takeoff_alt_m])
+            return Reference(tgt, vel_up_max_m_s=self.params.get("MPC_TKO_SPEED"))
+        if nav in (NavState.AUTO_LAND, NavState.DESCEND) or (
+            nav == NavState.AUTO_RTL and self._rtl_descending
+        ):
+            xy = self._land_xy_m if nav != NavState.AUTO_RTL else self.home_enu_m[:2]
+            return Reference(
+                np.array([xy[0], xy[1], math.nan]),
+                np.array([math.nan, math.nan, -self.params.get("MPC_LAND_SPEED")]),
+            )
+        if nav == NavState.AUTO_RTL:
+            d = self.home_enu_m[:2] - p[:2]
+            dist = float(np.hypot(*d))
+            if dist <= RTL_ACCEPT_M:
+                self._rtl_descending = True
+                self._land_xy_m = self.home_enu_m[:2].copy()
+                return self._reference()
+            v_xy = d / dist * min(RTL_CRUISE_M_S, dist * self.params.get("MPC_XY_P"))
+            return Reference(
+                np.array([math.nan, math.nan, self._hold_enu_m[2]]),
+                np.array([v_xy[0], v_xy[1], math.nan]),
+            )
+        # AUTO_LOITER and anything else: hold the captured position
+        return Reference(self._hold_enu_m.copy())
+
+    def _update_yaw(self, dt_s: float) -> None:
+        sp = self.setpoint
+        if self.nav != NavState.OFFBOARD or sp is None:
+            return
+        m = self.model
+        rate_max = math.radians(self.params.get("MPC_YAWRAUTO_MAX"))
+        if sp.yaw_rad is not None:
+            err = (sp.yaw_rad - m.yaw_rad + math.pi) % (2 * math.pi) - math.pi
+            if self.dynamics == "ideal":
+                m.yaw_rad = sp.yaw_rad
+            else:
+                step = max(-rate_max * dt_s, min(rate_max * dt_s, err))
+                m.yaw_rad += step
+        elif sp.yaw_rate_rad_s is not None:
+            m.yaw_rad += sp.yaw_rate_rad_s * dt_s
+        m.yaw_rad = (m.yaw_rad + math.pi) % (2 * math.pi) - math.pi
+
+    def step(self, now_s: float, dt_s: float) -> None:
+        """Advance commander timers and physics by ``dt_s`` to ``now_s``. Never raises."""
+        try:
+            self._step(float(now_s), float(dt_s))
+        except Exception:
+            self._count("step_error")
+
+    def _step(self, now_s: float, dt_s: float) -> None:
+        if not (math.isfinite(dt_s) and dt_s > 0 and math.isfinite(now_s)):
+            self._count("bad_dt")
+            return
+        self.t_s = now_s
+        self._update_nav(now_s)
+        m = self.model
+        ref = self._reference()
+        if ref is None:
+            m.vel_enu_m_s = np.zeros(3)
+            m.acc_enu_m_s2 = np.zeros(3)
+            m.roll_rad = m.pitch_rad = 0.0
+            self._dist = np.zeros(3)
+        else:
+            in_flight = not self.landed or m.pos_enu_m[2] > 0
+            dist = np.zeros(3)
+            if self.disturbance is not None and in_flight and not ref.motors_off:
+                d = np.asarray(self.disturbance.accel(now_s, m.pos_enu_m), dtype=float)
+                dist = d if d.shape == (3,) and np.isfinite(d).all() else np.zeros(3)
+            self._dist = dist
+            self._update_yaw(dt_s)
+            m.step(ref, dist, dt_s, self._limits())
+            if m.pos_enu_m[2] <= 0.0:  # ground contact
+                m.pos_enu_m = np.array([m.pos_enu_m[0], m.pos_enu_m[1], 0.0])
+                if m.vel_enu_m_s[2] <= 0.0:
+                    m.vel_enu_m_s = np.zeros(3)
+                    m.acc_enu_m_s2 = np.zeros(3)
+                    self._dist = np.zeros(3)
+        self._land_detector(now_s)
+        if self.nav == NavState.AUTO_TAKEOFF and (
+            abs(m.pos_enu_m[2] - self._takeoff_alt_m) <= TAKEOFF_ACCEPT_M
+        ):
+            self._event(Ev.TAKEOFF_DONE, now_s)
+            self._hold_enu_m[2] = self._takeoff_alt_m
+        if self.autodisarm.update(
+            now_s,
+            self.cmdr.armed,
+            self.landed,
+            self.params.get("COM_DISARM_LAND"),
+            self.params.get("COM_DISARM_PRFLT"),
+        ):
+            self._event(Ev.AUTO_DISARM, now_s)
+            self._count("auto_disarm")
+        att = (m.roll_rad, m.pitch_rad, m.yaw_rad)
+        self._rates = tuple(  # type: ignore[assignment]
+            ((a - b + math.pi) % (2 * math.pi) - math.pi) / dt_s
+            for a, b in zip(att, self._prev_att, strict=True)
+        )
+        self._prev_att = att
+
+    def _land_detector(self, now_s: float) -> None:
+        m = self.model
+        on_ground = m.pos_enu_m[2] <= 0.01 and abs(m.vel_enu_m_s[2]) <= 0.1
+        if not on_ground:
+            self._ground_since_s = None
+            self.landed = False
+            return
+        if self._ground_since_s is None:
+            self._ground_since_s = now_s
+        if now_s - self._ground_since_s >= LAND_DETECT_S:
+            self.landed = True
+
+    # -- state out -----------------------------------------------------------------------------
+
+    @property
+    def custom_mode(self) -> int:
+        return px4_modes.custom_mode_of(self.nav)
+
+    def snapshot(self) -> VehicleState:
+        m = self.model
+        sp = self.setpoint
+        in_off = self.nav == NavState.OFFBOARD and self.cmdr.armed
+        cmd_acc, cmd_vel = _nan3(), _nan3()
+        if in_off and sp is not None:
+            if sp.is_accel_only:
+                cmd_acc = sp.acc_enu_m_s2.copy()
+            if np.isfinite(sp.vel_enu_m_s).any():
+                cmd_vel = sp.vel_enu_m_s.copy()
+        return VehicleState(
+            t_s=self.t_s,
+            pos_enu_m=m.pos_enu_m.copy(),
+            vel_enu_m_s=m.vel_enu_m_s.copy(),
+            acc_enu_m_s2=m.acc_enu_m_s2.copy(),
+            cmd_accel_enu_m_s2=cmd_acc,
+            cmd_vel_enu_m_s=cmd_vel,
+            dist_enu_m_s2=self._dist.copy(),
+            custom_mode=self.custom_mode,
+            mode_name=px4_modes.mode_name(self.nav),
+            armed=self.cmdr.armed,
+            landed=self.landed,
+            in_offboard=in_off,
+            last_setpoint_time_boot_ms=None if sp is None else sp.time_boot_ms,
+            roll_rad=m.roll_rad,
+            pitch_rad=m.pitch_rad,
+            yaw_rad=m.yaw_rad,
+        )
+
+    # -- telemetry -----------------------------------------------------------------------------
+
+    def telemetry_due(self, now_s: float) -> list[MAVLink_message]:
+        """Messages whose stream interval elapsed at ``now_s`` (at most one per stream)."""
+        out: list[MAVLink_message] = []
+        try:
+            for mid, iv in self._intervals_s.items():
+                if math.isinf(iv) or now_s < self._next_due_s[mid]:
+                    continue
+                nxt = self._next_due_s[mid] + iv
+                self._next_due_s[mid] = nxt if nxt > now_s else now_s + iv
+                if mid == mavlink2.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED and not (
+                    self.nav == NavState.OFFBOARD and self.setpoint is not None
+                ):
+                    continue
+                msg = self.build(mid, now_s)
+                if msg is not None:
+                    out.append(msg)
+        except Exception:
+            self._count("telemetry_error")
+        return out
+
+    def _base_mode(self) -> int:
+        b = px4_modes.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        info = px4_modes.MODES[self.nav]
+        if info.main in (px4_modes.MAIN_AUTO, px4_modes.MAIN_OFFBOARD):
+            b |= (
+                px4_modes.MAV_MODE_FLAG_AUTO_ENABLED
+                | px4_modes.MAV_MODE_FLAG_GUIDED_ENABLED
+                | px4_modes.MAV_MODE_FLAG_STABILIZE_ENABLED
+            )
+        elif info.main == px4_modes.MAIN_POSCTL:
+            b |= (
+                px4_modes.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
+                | px4_modes.MAV_MODE_FLAG_GUIDED_ENABLED
+                | px4_modes.MAV_MODE_FLAG_STABILIZE_ENABLED
+            )
+        else:
+            b |= px4_modes.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
+        if self.cmdr.armed:
+            b |= px4_modes.MAV_MODE_FLAG_SAFETY_ARMED
+        return b
+
+    def _quat(self) -> list[float]:
+        r, p, y = self.model.roll_rad, self.model.pitch_rad, self.model.yaw_rad
+        cr, sr = math.cos(r / 2), math.sin(r / 2)
+        cp, sp = math.cos(p / 2), math.sin(p / 2)
+        cy, sy = math.cos(y / 2), math.sin(y / 2)
+        return [
+            cr * cp * cy + sr * sp * sy,
+            sr * cp * cy - cr * sp * sy,
+            cr * sp * cy + sr * cp * sy,
+            cr * cp * sy - sr * sp * cy,
+        ]
+
+    def build(self, msg_id: int, now_s: float) -> MAVLink_message | None:
+        """One telemetry message by id, stamped at ``now_s``; None when the id is unknown."""
+        m = self.model
+        tbm = round(now_s * 1000) & 0xFFFFFFFF
+        tus = round(now_s * 1e6)
+        p_ned = enu_to_ned(m.pos_enu_m)
+        v_ned = enu_to_ned(m.vel_enu_m_s)
+        rr, pr, yr = self._rates
+        if msg_id == mavlink2.MAVLINK_MSG_ID_HEARTBEAT:
+            failsafe = self.cmdr.armed and self.nav != self.cmdr.intended
+            status = (
+                mavlink2.MAV_STATE_CRITICAL
+                if failsafe
+                else mavlink2.MAV_STATE_ACTIVE
+                if self.cmdr.armed
+                else mavlink2.MAV_STATE_STANDBY
+            )
+            return mavlink2.MAVLink_heartbeat_message(
+                mavlink2.MAV_TYPE_QUADROTOR,
+                mavlink2.MAV_AUTOPILOT_PX4,
+                self._base_mode(),
+                self.custom_mode,
+                status,
+                3,
+            )
+        if msg_id == mavlink2.MAVLINK_MSG_ID_ATTITUDE:
+            return mavlink2.MAVLink_attitude_message(
+                tbm, m.roll_rad, m.pitch_rad, m.yaw_rad, rr, pr, yr
+            )
+        if msg_id == mavlink2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION:
+            q = self._quat()
+            return mavlink2.MAVLink_attitude_quaternion_message(
+                tbm, q[0], q[1], q[2], q[3], rr, pr, yr, [0.0, 0.0, 0.0, 0.0]
+            )
+        if msg_id == mavlink2.MAVLINK_MSG_ID_HIGHRES_IMU:
+            # specific force in body FRD (yaw-rotated only; small-angle approximation)
+            f_ned = enu_to_ned(m.acc_enu_m_s2) - np.array([0.0, 0.0, G_M_S2])
+            c, s = math.cos(m.yaw_rad), math.sin(m.yaw_rad)
+            fx, fy = c * f_ned[0] + s * f_ned[1], -s * f_ned[0] + c * f_ned[1]
+            return mavlink2.MAVLink_highres_imu_message(
+                tus, fx, fy, f_ned[2], rr, pr, yr, 0.2, 0.0, 0.4, 1013.25, 0.0,
+                HOME_ALT_M + m.pos_enu_m[2], 25.0, 0x1FFF, 0,
+            )
+        if msg_id == mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
+            return mavlink2.MAVLink_local_position_ned_message(tbm, *p_ned, *v_ned)
+        if msg_id == mavlink2.MAVLINK_MSG_ID_ODOMETRY:
+            nan21 = [math.nan] * 21
+            # PX4: pose in LOCAL_FRD… reported as MAV_FRAME_LOCAL_NED, velocity in BODY_FRD
+            c, s = math.cos(m.yaw_rad), math.sin(m.yaw_rad)
+            vb = [c * v_ned[0] + s * v_ned[1], -s * v_ned[0] + c * v_ned[1], v_ned[2]]
+            return mavlink2.MAVLink_odometry_message(
+                tus, mavlink2.MAV_FRAME_LOCAL_NED, mavlink2.MAV_FRAME_BODY_FRD,
+                *p_ned, self._quat(), *vb, rr, pr, yr, nan21, nan21, 0,
+                mavlink2.MAV_ESTIMATOR_TYPE_VIO, 100,
+            )
+        if msg_id == mavlink2.MAVLINK_MSG_ID_SYS_STATUS:
+            sensors = 0x3FFFFF & ~(0x200000)
+            return mavlink2.MAVLink_sys_status_message(
+                sensors, sensors, sensors, 150, 16200, 1000, 95, 0, 0, 0, 0, 0, 0
+            )
+        if msg_id == mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
+            landed_state = self._landed_state()
+            return mavlink2.MAVLink_extended_sys_state_message(
+                mavlink2.MAV_VTOL_STATE_UNDEFINED, landed_state
+            )
+        if msg_id == mavlink2.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED:
+            sp = self.setpoint
+            if sp is None:
+                return None
+            return mavlink2.MAVLink_position_target_local_ned_message(
+                tbm, FRAME_LOCAL_NED, sp.type_mask & ~_FORCE,
+                *np.nan_to_num(enu_to_ned(sp.pos_enu_m)),
+                *np.nan_to_num(enu_to_ned(sp.vel_enu_m_s)),
+                *np.nan_to_num(enu_to_ned(sp.acc_enu_m_s2)),
+                sp.yaw_rad if sp.yaw_rad is not None else math.nan,
+                sp.yaw_rate_rad_s if sp.yaw_rate_rad_s is not None else math.nan,
+            )
+        if msg_id == mavlink2.MAVLINK_MSG_ID_SYSTEM_TIME:
+            return mavlink2.MAVLink_system_time_message(0, tbm)
+        if msg_id == mavlink2.MAVLINK_MSG_ID_TIMESYNC:
+            return mavlink2.MAVLink_timesync_message(0, round(now_s * 1e9))
+        if msg_id == mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
+            lat, lon = self._latlon(m.pos_enu_m)
+            return mavlink2.MAVLink_global_position_int_message(
+                tbm, lat, lon, round((HOME_ALT_M + m.pos_enu_m[2]) * 1000),
+                round(m.pos_enu_m[2] * 1000), *(round(x * 100) for x in v_ned),
+                round(math.degrees(m.yaw_rad) % 360 * 100),
+            )
+        if msg_id == mavlink2.MAVLINK_MSG_ID_HOME_POSITION:
+            lat, lon = self._latlon(self.home_enu_m)
+            h = enu_to_ned(self.home_enu_m)
+            return mavlink2.MAVLink_home_position_message(
+                lat, lon, round(HOME_ALT_M * 1000), *h, [1.0, 0.0, 0.0, 0.0], 0, 0, 0, tus
+            )
+        if msg_id == mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
+            caps = (
+                mavlink2.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT
+                | mavlink2.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+                | mavlink2.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+                | mavlink2.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+                | mavlink2.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
+                | mavlink2.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+                | mavlink2.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+            )
+            version = (1 << 24) | (16 << 16) | (0 << 8) | 255  # v1.16.0 official
+            return mavlink2.MAVLink_autopilot_version_message(
+                caps, version, version, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0,
+                1000 + self.sysid, [0] * 18,
+            )
+        return None
+
+    def _landed_state(self) -> int:
+        if self.landed:
+            return mavlink2.MAV_LANDED_STATE_ON_GROUND
+        if self.nav == NavState.AUTO_TAKEOFF:
+            return mavlink2.MAV_LANDED_STATE_TAKEOFF
+        if self.nav in (NavState.AUTO_LAND, NavState.DESCEND) or (
+            self.nav == NavState.AUTO_RTL and self._rtl_descending
+        ):
+            return mavlink2.MAV_LANDED_STATE_LANDING
+        return mavlink2.MAV_LANDED_STATE_IN_AIR
+
+    @staticmethod
+    def _latlon(p_enu: FloatArray) -> tuple[int, int]:
+        lat = HOME_LAT_DEG + p_enu[1] / _M_PER_DEG_LAT
+        lon = HOME_LON_DEG + p_enu[0] / (_M_PER_DEG_LAT * math.cos(math.radians(HOME_LAT_DEG)))
+        return round(lat * 1e7), round(lon * 1e7)

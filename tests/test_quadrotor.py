@@ -1,0 +1,127 @@
+"""The quadrotor model against analytic expectations (pure, no I/O)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from sitl_shim import px4_modes
+from sitl_shim.quadrotor import (
+    G_M_S2,
+    Limits,
+    QuadrotorModel,
+    QuadrotorParams,
+    Reference,
+    attitude_from_thrust,
+    limit_accel,
+)
+from sitl_shim.vehicle import Vehicle
+from tests.helpers_mavlink import Driver, setpoint
+
+NAN3 = np.full(3, math.nan)
+
+
+def acc_ref(a: list[float]) -> Reference:
+    return Reference(NAN3, NAN3, np.array(a, dtype=float))
+
+
+def run(m: QuadrotorModel, ref: Reference, t_s: float, dt_s: float = 0.001,
+        dist: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> None:
+    for _ in range(round(t_s / dt_s)):
+        m.step(ref, np.array(dist), dt_s, Limits())
+
+
+def test_first_order_lag_matches_closed_form() -> None:
+    tau = 0.2
+    m = QuadrotorModel(np.zeros(3), QuadrotorParams(tau_s=tau, drag_per_s=0.0))
+    a = 1.5
+    t = 0.5
+    run(m, acc_ref([a, 0.0, 0.0]), t)
+    assert m.acc_enu_m_s2[0] == pytest.approx(a * (1 - math.exp(-t / tau)), rel=1e-2)
+    assert m.vel_enu_m_s[0] == pytest.approx(a * (t - tau * (1 - math.exp(-t / tau))), rel=1e-2)
+
+
+def test_linear_drag_terminal_velocity() -> None:
+    k = 0.5
+    m = QuadrotorModel(np.zeros(3), QuadrotorParams(tau_s=0.05, drag_per_s=k))
+    run(m, acc_ref([0.0, 1.0, 0.0]), 12.0, dt_s=0.002)
+    assert m.vel_enu_m_s[1] == pytest.approx(1.0 / k, rel=5e-3)
+
+
+def test_tilt_limit_keeps_vertical_priority() -> None:
+    lim = Limits(tilt_max_rad=math.radians(30.0))
+    a = limit_accel(np.array([20.0, 0.0, 1.0]), lim)
+    assert a[2] == pytest.approx(1.0)
+    assert a[0] == pytest.approx((G_M_S2 + 1.0) * math.tan(math.radians(30.0)))
+    assert math.degrees(math.atan2(a[0], G_M_S2 + a[2])) == pytest.approx(30.0)
+
+
+def test_vertical_acceleration_limits() -> None:
+    lim = Limits(acc_up_max_m_s2=4.0, acc_down_max_m_s2=3.0)
+    assert limit_accel(np.array([0.0, 0.0, 9.0]), lim)[2] == pytest.approx(4.0)
+    assert limit_accel(np.array([0.0, 0.0, -9.0]), lim)[2] == pytest.approx(-3.0)
+    m = QuadrotorModel(np.zeros(3), QuadrotorParams(drag_per_s=0.0))
+    run(m, acc_ref([0.0, 0.0, 50.0]), 2.0)
+    assert m.acc_enu_m_s2[2] == pytest.approx(4.0, abs=1e-3)
+
+
+def test_attitude_from_thrust_direction() -> None:
+    roll, pitch = attitude_from_thrust(np.array([0.0, 1.0, 0.0]), 0.0)  # 1 m/s² north
+    assert math.degrees(pitch) == pytest.approx(-5.82, abs=0.01) and roll == pytest.approx(0.0)
+    roll, pitch = attitude_from_thrust(np.array([1.0, 0.0, 0.0]), 0.0)  # east = right
+    assert math.degrees(roll) == pytest.approx(5.82, abs=0.01) and pitch == pytest.approx(0.0)
+    roll, pitch = attitude_from_thrust(np.array([1.0, 0.0, 0.0]), math.pi / 2)  # facing east
+    assert math.degrees(pitch) == pytest.approx(-5.82, abs=0.01)
+    assert roll == pytest.approx(0.0, abs=1e-12)
+
+
+def test_hover_bias_drifts_under_accel_control_and_is_trimmed_by_velocity_loop() -> None:
+    bias = -0.3
+    qp = QuadrotorParams(hover_bias_m_s2=bias, drag_per_s=0.0)
+    m = QuadrotorModel(np.array([0.0, 0.0, 10.0]), qp)
+    run(m, acc_ref([0.0, 0.0, 0.0]), 2.0)
+    assert m.pos_enu_m[2] == pytest.approx(10.0 + 0.5 * bias * 4.0, abs=0.05)
+    m = QuadrotorModel(np.array([0.0, 0.0, 10.0]), qp)
+    run(m, Reference(NAN3, np.zeros(3), NAN3), 15.0, dt_s=0.002)
+    assert abs(m.vel_enu_m_s[2]) < 1e-3
+    assert m.vel_int_m_s2[2] == pytest.approx(-bias, abs=1e-2)
+
+
+def test_position_loop_converges_with_constant_disturbance() -> None:
+    m = QuadrotorModel(np.array([0.0, 0.0, 5.0]), QuadrotorParams())
+    run(m, Reference(np.array([2.0, -1.0, 6.0]), NAN3, NAN3), 25.0, dt_s=0.002,
+        dist=(0.3, -0.2, 0.1))
+    assert m.pos_enu_m == pytest.approx([2.0, -1.0, 6.0], abs=0.02)
+
+
+def test_velocity_limit_in_position_mode() -> None:
+    m = QuadrotorModel(np.array([0.0, 0.0, 5.0]), QuadrotorParams())
+    run(m, Reference(np.array([500.0, 0.0, 5.0]), NAN3, NAN3), 20.0, dt_s=0.002)
+    assert m.vel_enu_m_s[0] == pytest.approx(12.0, abs=0.2)  # MPC_XY_VEL_MAX
+
+
+def test_params_validated() -> None:
+    with pytest.raises(ValueError, match="tau_s"):
+        QuadrotorParams(tau_s=0.0)
+    with pytest.raises(ValueError, match="drag_per_s"):
+        QuadrotorParams(drag_per_s=float("nan"))
+
+
+def test_quadrotor_vehicle_takeoff_hold_and_offboard_accel() -> None:
+    v = Vehicle(0, [0.0, 0.0, 5.0], airborne=False, dynamics="quadrotor",
+                quad_params=QuadrotorParams(hover_bias_m_s2=-0.2))
+    d = Driver(v, dt_s=0.004)
+    assert d.cmd(400, 1) == 0 and d.cmd(22) == 0
+    d.run_until(lambda: v.snapshot().custom_mode == px4_modes.HOLD, 15.0)
+    d.run(5.0)
+    assert v.snapshot().pos_enu_m == pytest.approx([0.0, 0.0, 2.5], abs=0.2)
+    d.start_stream(setpoint(d.link, 3135, acc_ned=(1.0, 0.0, 0.0)), hz=50.0)
+    d.run(0.3)
+    assert d.cmd(176, 1, 6, 0) == 0
+    y0 = v.snapshot().pos_enu_m[1]
+    d.run(2.0)
+    s = v.snapshot()
+    assert s.pos_enu_m[1] - y0 > 1.0  # moved north
+    assert math.degrees(s.pitch_rad) == pytest.approx(-5.8, abs=0.3)
