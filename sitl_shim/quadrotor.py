@@ -161,6 +161,10 @@ class IdealModel:
             self.acc_enu_m_s2 = a
             self.roll_rad = self.pitch_rad = 0.0
             return
+        rp, rv, ra = ref.pos_m, ref.vel_m_s, ref.acc_m_s2
+        if not (math.isfinite(rp[0]) or math.isfinite(rp[1]) or math.isfinite(rp[2])):
+            self._step_no_position(rv, ra, dist_enu_m_s2, dt_s)
+            return
         p1, v1, a1 = p0.copy(), v0.copy(), np.zeros(3)
         xy_max, up_max, dn_max = _vel_limits(ref, lim)
         pos_ax = np.isfinite(ref.pos_m)
@@ -184,7 +188,7 @@ class IdealModel:
             p_sp = np.where(pos_ax, ref.pos_m, p0)
             v_des = np.where(pos_ax, v_ff + k * (p_sp - p0), 0.0)
             v_lim = _clamp_vel(v_des, xy_max, up_max, dn_max)
-            if np.allclose(v_lim, v_des):
+            if float(np.max(np.abs(v_lim - v_des))) <= 1e-9:
                 pstar = p_sp + np.divide(v_ff, k, out=np.zeros(3), where=k > 0)
                 decay = np.exp(-k * dt_s)
                 pp = np.where(k > 0, pstar + (p0 - pstar) * decay, p0 + v_ff * dt_s)
@@ -196,6 +200,38 @@ class IdealModel:
         a1[~acc_ax] = (v1[~acc_ax] - v0[~acc_ax]) / dt_s if dt_s > 0 else 0.0
         self.pos_enu_m, self.vel_enu_m_s, self.acc_enu_m_s2 = p1, v1, a1
         self.roll_rad, self.pitch_rad = attitude_from_thrust(a1 - dist_enu_m_s2, self.yaw_rad)
+
+    def _step_no_position(
+        self, rv: FloatArray, ra: FloatArray, dist: FloatArray, dt_s: float
+    ) -> None:
+        """The same laws as ``step`` for a reference without position axes (the formation's
+        acceleration and velocity setpoints), in scalar arithmetic: the hot path of the shim."""
+        p0, v0 = self.pos_enu_m, self.vel_enu_m_s
+        p1 = [0.0, 0.0, 0.0]
+        v1 = [0.0, 0.0, 0.0]
+        a1 = [0.0, 0.0, 0.0]
+        thrust = [0.0, 0.0, 0.0]
+        for i in range(3):
+            pi, vi = float(p0[i]), float(v0[i])
+            if math.isfinite(rv[i]):  # velocity axis: ṗ = v exactly
+                vc = float(rv[i])
+                p1[i], v1[i] = pi + vc * dt_s, vc
+                a1[i] = (vc - vi) / dt_s if dt_s > 0 else 0.0
+                thrust[i] = a1[i] - float(dist[i])
+            elif math.isfinite(ra[i]):  # acceleration axis: exact double integrator with Δ
+                ai = float(ra[i]) + float(dist[i])
+                p1[i] = pi + vi * dt_s + 0.5 * ai * dt_s * dt_s
+                v1[i] = vi + ai * dt_s
+                a1[i] = ai
+                thrust[i] = float(ra[i])
+            else:  # uncommanded axis: zero velocity
+                p1[i], v1[i] = pi, 0.0
+                a1[i] = -vi / dt_s if dt_s > 0 else 0.0
+                thrust[i] = a1[i] - float(dist[i])
+        self.pos_enu_m = np.array(p1)
+        self.vel_enu_m_s = np.array(v1)
+        self.acc_enu_m_s2 = np.array(a1)
+        self.roll_rad, self.pitch_rad = attitude_from_thrust(np.array(thrust), self.yaw_rad)
 
 
 class QuadrotorModel:

@@ -1,0 +1,329 @@
+"""Shim benchmarks: (1) how many vehicles this machine simulates in real time, (2) the lockstep
+step rate for 10 vehicles answered by a trivial in-process responder over UDP.
+
+    .venv/bin/python benchmarks/bench_shim.py [--quick]
+
+(1) runs N vehicles (paper10's, then more on a grid) as fast as they go for a fixed stretch of
+sim time, with their UDP telemetry and bearing sensors, and reports the real-time factor
+(sim s per wall s); the capacity is the largest N with a factor >= 1. (2) puts paper10's 10
+vehicles in OFFBOARD under --lockstep; the responder gets each bearing frame straight from the
+shim (a hook in place of the MQTT publisher, so the broker is not measured) and answers it with
+a setpoint over real UDP; reported: frames (lockstep steps) per wall second and sim speed.
+With Mosquitto installed, (2) is repeated through a real broker. Results go to
+benchmarks/results/shim.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import json
+import logging
+import os
+import platform
+import shutil
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+
+from sitl_shim.server import REMOTE_TO_LOCAL_OFFSET, Shim, ShimOptions  # noqa: E402
+from sitl_shim.world_config import WorldConfig, load_world, parse_world  # noqa: E402
+
+PAPER = ROOT / "configs" / "paper10.yaml"
+RESULTS = ROOT / "benchmarks" / "results" / "shim.json"
+
+
+def world_of(n: int, dynamics: str = "ideal") -> WorldConfig:
+    """paper10's agents, extended on a 2 m grid when n > 10; a ring plus chords as the graph."""
+    base = load_world(PAPER)
+    agents: list[dict[str, Any]] = [
+        {"id": a.id, "role": a.role, "initial": list(a.initial_enu_m)} for a in base.agents[:n]
+    ]
+    for k in range(len(agents), n):
+        agents.append(
+            {
+                "id": k + 1,
+                "role": "follower",
+                "initial": [2.0 * (k % 8) - 7.0, 2.0 * (k // 8) + 4.0, 5.0],
+            }
+        )
+    edges = {
+        (min(i, j), max(i, j))
+        for i in range(1, n + 1)
+        for j in (i % n + 1, (i + 2) % n + 1)
+        if i != j
+    }
+    return parse_world(
+        {
+            "name": f"bench{n}",
+            "fleet": f"bench{n}",
+            "seed": 1,
+            "agents": agents,
+            "graph": {"edges": [list(e) for e in sorted(edges)]},
+            "rates": {"sensing_hz": 50.0},
+            "spawn": "airborne",
+            "dynamics": {"kind": dynamics},
+        }
+    )
+
+
+def free_base(n: int) -> int:
+    for base in range(30000, 60000, 97):
+        socks = []
+        try:
+            for p in [*range(base, base + n), *range(base + 40, base + 40 + n)]:
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind(("127.0.0.1", p))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise RuntimeError("no free UDP ports")
+
+
+# -- (1) real-time capacity -------------------------------------------------------------------
+
+
+async def realtime_factor(n: int, sim_s: float, dynamics: str) -> float:
+    world = world_of(n, dynamics)
+    opts = ShimOptions(mqtt=False, base_port=free_base(n), speed=1e6, duration_s=sim_s)
+    shim = Shim(world, opts)
+    t0 = time.perf_counter()
+    summary = await shim.run()
+    return summary.sim_t_s / (time.perf_counter() - t0)
+
+
+# -- (2) lockstep step rate -------------------------------------------------------------------
+
+
+class HookPublisher:
+    """Stands where the MQTT publisher is: hands each bearing frame to a callback."""
+
+    def __init__(self, on_frame: Any) -> None:
+        self.on_frame = on_frame
+        self.connected = True
+        self.stats = {"published": 0, "dropped": 0, "connects": 1, "errors": 0}
+
+    def publish(self, topic: str, payload: bytes) -> bool:
+        self.stats["published"] += 1
+        if topic.endswith("/bearings"):
+            doc = json.loads(payload)
+            self.on_frame(int(doc["id"]), float(doc["t_s"]))
+        return True
+
+    def pending(self) -> int:
+        return 0
+
+
+class UdpResponder:
+    """One UDP socket per vehicle at base+i (where PX4 streams), answering each frame with a
+    zero-acceleration setpoint stamped with the frame time."""
+
+    def __init__(self, n: int, base: int) -> None:
+        self.base = base
+        self.mav = {
+            i: mavlink.MAVLink(None, srcSystem=i, srcComponent=191) for i in range(1, n + 1)
+        }
+        self.socks: dict[int, socket.socket] = {}
+        for i in range(1, n + 1):
+            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            s.bind(("127.0.0.1", base + i - 1))
+            s.setblocking(False)
+            self.socks[i] = s
+        self.loop = asyncio.get_running_loop()
+        for s in self.socks.values():  # discard the telemetry
+            self.loop.add_reader(s.fileno(), self._drain, s)
+        self.answers = 0
+
+    @staticmethod
+    def _drain(s: socket.socket) -> None:
+        for _ in range(1000):
+            try:
+                s.recvfrom(65535)
+            except BlockingIOError:
+                return
+
+    def _send(self, i: int, msg: Any) -> None:
+        buf = bytes(msg.pack(self.mav[i]))
+        self.mav[i].seq = (self.mav[i].seq + 1) % 256
+        self.socks[i].sendto(buf, ("127.0.0.1", self.base + REMOTE_TO_LOCAL_OFFSET + i - 1))
+
+    def answer(self, i: int, t_s: float) -> None:
+        self.answers += 1
+        self._send(
+            i,
+            mavlink.MAVLink_set_position_target_local_ned_message(
+                round(t_s * 1000), i, 1, 1, 3135, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0
+            ),
+        )
+
+    def set_offboard(self, i: int) -> None:
+        self._send(i, mavlink.MAVLink_command_long_message(i, 1, 176, 0, 1, 6, 0, 0, 0, 0, 0))
+
+    def close(self) -> None:
+        for s in self.socks.values():
+            self.loop.remove_reader(s.fileno())
+            s.close()
+
+
+async def _lockstep_measure(
+    shim: Shim, resp: UdpResponder, ids: list[int], measure_s: float
+) -> dict[str, float]:
+    deadline = time.monotonic() + 20.0
+    while not all(v.snapshot().in_offboard for v in shim.vehicles.values()):
+        if time.monotonic() > deadline:
+            raise RuntimeError("vehicles did not enter OFFBOARD")
+        for i in ids:
+            resp.set_offboard(i)
+        await asyncio.sleep(0.2)
+    g0, s0, t0, to0 = shim.clock.gates, shim.t_s, time.monotonic(), shim.clock.timeouts
+    await asyncio.sleep(measure_s)
+    wall = time.monotonic() - t0
+    return {
+        "steps_per_s": (shim.clock.gates - g0) / wall,
+        "sim_speed": (shim.t_s - s0) / wall,
+        "timeouts": float(shim.clock.timeouts - to0),
+    }
+
+
+async def lockstep_rate_hook(n: int, measure_s: float) -> dict[str, float]:
+    world = world_of(n)
+    base = free_base(n)
+    shim = Shim(world, ShimOptions(mqtt=False, base_port=base, lockstep=True, speed=1.0))
+    stop = asyncio.Event()
+    task = asyncio.create_task(shim.run(stop))
+    await shim.ready.wait()
+    resp = UdpResponder(n, base)
+    shim.mqtt = HookPublisher(lambda i, t: resp.loop.call_soon(resp.answer, i, t))  # type: ignore[assignment]
+    try:
+        return await _lockstep_measure(shim, resp, list(world.ids), measure_s)
+    finally:
+        stop.set()
+        await task
+        resp.close()
+
+
+async def lockstep_rate_mosquitto(n: int, measure_s: float, binary: str) -> dict[str, float]:
+    import aiomqtt
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    d = tempfile.mkdtemp()
+    conf = Path(d) / "m.conf"
+    conf.write_text(f"listener {port} 127.0.0.1\nallow_anonymous true\n")
+    broker = subprocess.Popen(
+        [binary, "-c", str(conf)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
+    try:
+        for _ in range(100):
+            with contextlib.suppress(OSError), socket.create_connection(("127.0.0.1", port), 0.1):
+                break
+            time.sleep(0.05)
+        world = world_of(n)
+        base = free_base(n)
+        shim = Shim(world, ShimOptions(broker_port=port, base_port=base, lockstep=True))
+        stop = asyncio.Event()
+        task = asyncio.create_task(shim.run(stop))
+        await shim.ready.wait()
+        resp = UdpResponder(n, base)
+
+        async def listen() -> None:
+            async with aiomqtt.Client("127.0.0.1", port) as c:
+                await c.subscribe(f"swarm/{world.fleet}/+/bearings")
+                async for m in c.messages:
+                    doc = json.loads(bytes(m.payload))  # type: ignore[arg-type,unused-ignore]
+                    resp.answer(int(doc["id"]), float(doc["t_s"]))
+
+        lt = asyncio.create_task(listen())
+        try:
+            return await _lockstep_measure(shim, resp, list(world.ids), measure_s)
+        finally:
+            lt.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await lt
+            stop.set()
+            await task
+            resp.close()
+    finally:
+        broker.terminate()
+        broker.wait(timeout=5)
+        shutil.rmtree(d, ignore_errors=True)
+
+
+async def amain(quick: bool) -> dict[str, Any]:
+    sim_s = 1.0 if quick else 3.0
+    out: dict[str, Any] = {
+        "machine": {
+            "cpus": os.cpu_count(),
+            "python": platform.python_version(),
+            "load_avg_1min_at_start": os.getloadavg()[0],
+        },
+        "realtime_factor": {},
+    }
+    for dyn in ("ideal", "quadrotor"):
+        rtf: dict[str, float] = {}
+        for n in (1, 2, 4, 6, 8, 10, 12, 16):
+            f = await realtime_factor(n, sim_s, dyn)
+            rtf[str(n)] = round(f, 3)
+            print(f"  {dyn:9s} {n:3d} vehicles: {f:6.2f}x real time", flush=True)
+            if f < 0.7:
+                break
+        out["realtime_factor"][dyn] = rtf
+        out.setdefault("vehicles_in_realtime", {})[dyn] = max(
+            [int(k) for k, v in rtf.items() if v >= 1.0], default=0
+        )
+    m = await lockstep_rate_hook(10, 2.0 if quick else 4.0)
+    out["lockstep_10_hook"] = {k: round(v, 2) for k, v in m.items()}
+    print(
+        f"  lockstep, 10 vehicles, in-process responder over UDP: "
+        f"{m['steps_per_s']:.0f} steps/s = {m['sim_speed']:.2f}x real time",
+        flush=True,
+    )
+    binary = shutil.which("mosquitto") or (
+        "/usr/sbin/mosquitto" if Path("/usr/sbin/mosquitto").exists() else None
+    )
+    if binary:
+        m = await lockstep_rate_mosquitto(10, 2.0 if quick else 4.0, binary)
+        out["lockstep_10_mosquitto"] = {k: round(v, 2) for k, v in m.items()}
+        print(
+            f"  lockstep, 10 vehicles, through Mosquitto: {m['steps_per_s']:.0f} steps/s = "
+            f"{m['sim_speed']:.2f}x real time",
+            flush=True,
+        )
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="shorter runs")
+    args = ap.parse_args()
+    logging.basicConfig(level=logging.WARNING)
+    logging.getLogger("sitl_shim").setLevel(logging.ERROR)  # "cannot keep up" is the point
+    print("sitl-shim benchmark (shared machine: numbers move with its load)")
+    res = asyncio.run(amain(args.quick))
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    RESULTS.write_text(json.dumps(res, indent=2) + "\n")
+    print(
+        f"vehicles in real time: {res['vehicles_in_realtime']}; "
+        f"lockstep 10 vehicles: {res['lockstep_10_hook']['steps_per_s']:.0f} steps/s; "
+        f"written to {RESULTS.relative_to(ROOT)}"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

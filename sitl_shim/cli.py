@@ -1,0 +1,203 @@
+"""``sitl-shim``: a fleet of emulated PX4 flight controllers with bearing sensors."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import logging
+import signal
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from urllib.parse import urlparse
+
+from sitl_shim.errors import ShimConfigError
+from sitl_shim.server import REMOTE_TO_LOCAL_OFFSET, Shim, ShimOptions
+from sitl_shim.world_config import WorldConfig, load_world
+
+log = logging.getLogger("sitl_shim")
+
+DESCRIPTION = """\
+Simulate the fleet of a scenario file as PX4 flight controllers (one process, N vehicles).
+
+Each agent id k of the scenario becomes PX4 SITL instance i = k-1 with MAVLink system id k:
+it binds UDP 127.0.0.1:(base+40+i) and streams MAVLink 2 to 127.0.0.1:(base+i) without
+waiting for anyone (default base 14540: sends from 14580+i to 14540+i, like PX4 SITL), and it
+answers every message to whoever sent it. Vehicles boot in Hold (AUTO.LOITER), disarmed on the
+ground below their initial positions, or hovering at them with `spawn: airborne`.
+
+Bearing sensors publish, for EVERY vehicle, one JSON frame per sensing period on
+swarm/<fleet>/<id>/bearings (unit vectors to its graph neighbours, ENU, stamped with the
+sensor time in the shim's sim clock); swarm/<fleet>/shim/status carries ground truth at ~2 Hz.
+
+Time: --realtime (default) follows the wall clock times --speed. --lockstep holds the sim after
+each bearing frame until every armed OFFBOARD vehicle has sent a setpoint whose time_boot_ms is
+at least that frame's time (or --lockstep-timeout of wall time passed: counted, logged and
+recorded); with no vehicle in OFFBOARD it runs like --realtime.
+"""
+
+EPILOG = """\
+examples:
+  sitl-shim configs/paper10.yaml                       # 10 vehicles, real time
+  sitl-shim configs/paper10.yaml --lockstep --record out/truth.npz --duration 100
+  sitl-shim configs/paper10.yaml --set spawn=ground --set sensors.noise_deg=0.2
+  mosquitto_sub -t 'swarm/paper10/3/bearings'           # watch vehicle 3's sensor
+
+The record (--record, NPZ) is rewritten atomically every 10 s and on exit (also on SIGINT and
+SIGTERM): t_s, ids, pos/vel/acc, commands, disturbances, custom_mode, armed, meta_json.
+"""
+
+
+def _broker(url: str) -> tuple[str, int]:
+    u = urlparse(url if "://" in url else f"mqtt://{url}")
+    if u.scheme not in ("mqtt", "tcp"):
+        raise ShimConfigError("--broker", f"expected mqtt://HOST:PORT, got {url!r}")
+    try:
+        port = u.port or 1883
+    except ValueError:
+        raise ShimConfigError("--broker", f"bad port in {url!r}") from None
+    return (u.hostname or "127.0.0.1", port)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="sitl-shim",
+        description=DESCRIPTION,
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("scenario", type=Path, help="scenario YAML (the same file the companion reads)")
+    p.add_argument(
+        "--broker",
+        default="mqtt://127.0.0.1:1883",
+        help="MQTT broker URL for the bearing sensors (default %(default)s)",
+    )
+    p.add_argument("--no-mqtt", action="store_true", help="run without a broker (no sensors)")
+    t = p.add_mutually_exclusive_group()
+    t.add_argument(
+        "--lockstep",
+        action="store_true",
+        help="advance past a bearing frame only once OFFBOARD vehicles answered it",
+    )
+    t.add_argument("--realtime", action="store_true", help="follow the wall clock (default)")
+    p.add_argument(
+        "--speed",
+        type=float,
+        default=1.0,
+        help="sim seconds per wall second when paced by the clock (default 1)",
+    )
+    p.add_argument(
+        "--lockstep-timeout",
+        type=float,
+        default=0.5,
+        metavar="S",
+        help="wall seconds to wait for the answers to a frame (default 0.5)",
+    )
+    p.add_argument(
+        "--physics-hz",
+        type=float,
+        default=250.0,
+        metavar="HZ",
+        help="vehicle dynamics step rate in sim time (default 250; steps always end on sensor "
+        "frames, and the ideal model is exact for any step)",
+    )
+    p.add_argument("--record", type=Path, metavar="PATH", help="ground-truth NPZ to write")
+    p.add_argument(
+        "--base-port",
+        type=int,
+        default=14540,
+        help="remote port of instance 0; instance i streams from base+40+i to base+i",
+    )
+    p.add_argument(
+        "--duration",
+        type=float,
+        metavar="S",
+        help="stop after S seconds of sim time (default: run until interrupted)",
+    )
+    p.add_argument("--fleet", help="MQTT fleet name (default: the scenario's `fleet`)")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a scenario field, e.g. --set sensors.noise_deg=0.2 (repeatable)",
+    )
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    return p
+
+
+def options_from_args(args: argparse.Namespace, world: WorldConfig) -> ShimOptions:
+    if not args.speed > 0:
+        raise ShimConfigError("--speed", f"must be > 0, got {args.speed!r}")
+    if not args.lockstep_timeout > 0:
+        raise ShimConfigError("--lockstep-timeout", f"must be > 0, got {args.lockstep_timeout!r}")
+    if args.duration is not None and not args.duration > 0:
+        raise ShimConfigError("--duration", f"must be > 0, got {args.duration!r}")
+    top = args.base_port + REMOTE_TO_LOCAL_OFFSET + max(a.instance for a in world.agents)
+    if args.base_port < 1024 or top > 65535:
+        raise ShimConfigError(
+            "--base-port", f"ports {args.base_port}..{top} are out of 1024..65535"
+        )
+    if not 1.0 <= args.physics_hz <= 1000.0:
+        raise ShimConfigError("--physics-hz", f"must be in [1, 1000], got {args.physics_hz!r}")
+    host, port = _broker(args.broker)
+    return ShimOptions(
+        physics_hz=float(args.physics_hz),
+        broker_host=host,
+        broker_port=port,
+        mqtt=not args.no_mqtt,
+        lockstep=bool(args.lockstep),
+        speed=float(args.speed),
+        lockstep_timeout_s=float(args.lockstep_timeout),
+        record_path=args.record,
+        base_port=int(args.base_port),
+        duration_s=args.duration,
+    )
+
+
+async def _amain(world: WorldConfig, options: ShimOptions) -> int:
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, stop.set)
+    shim = Shim(world, options)
+    summary = await shim.run(stop)
+    log.info(
+        "stopped at t=%.3f s after %.1f s wall: %d frames, %d lockstep gates, %d timeouts, MQTT %s",
+        summary.sim_t_s,
+        summary.wall_s,
+        summary.frames,
+        summary.lockstep_gates,
+        summary.lockstep_timeouts,
+        summary.mqtt,
+    )
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.INFO,
+        format="%(asctime)s sitl-shim %(levelname)s %(message)s",
+        stream=sys.stderr,
+    )
+    try:
+        world = load_world(args.scenario, args.set)
+        if args.fleet:
+            world = world.with_fleet(args.fleet)
+        options = options_from_args(args, world)
+    except ShimConfigError as exc:
+        print(f"sitl-shim: error: {exc}", file=sys.stderr)
+        return 2
+    try:
+        return asyncio.run(_amain(world, options))
+    except ShimConfigError as exc:
+        print(f"sitl-shim: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # e.g. a port already in use
+        print(f"sitl-shim: error: {exc}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

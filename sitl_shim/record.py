@@ -1,0 +1,123 @@
+"""Ground-truth record of a shim run (docs/interfaces.md, "Files").
+
+``GroundTruth`` accumulates one row per sensor frame from the vehicles' snapshots (pure);
+``write_npz_atomic`` writes the columnar NPZ to a temporary file in the same directory and
+renames it over the target, so a reader never sees a half-written file. Arrays::
+
+    t_s (T,)  ids (n,)  pos_enu_m, vel_enu_m_s, acc_enu_m_s2, cmd_accel_enu_m_s2 (NaN when the
+    setpoint is not an acceleration), cmd_vel_enu_m_s, dist_enu_m_s2 (T, n, 3)
+    custom_mode (T, n) uint32   armed (T, n) bool   meta_json (str)
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import tempfile
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+VEC_FIELDS = (
+    "pos_enu_m",
+    "vel_enu_m_s",
+    "acc_enu_m_s2",
+    "cmd_accel_enu_m_s2",
+    "cmd_vel_enu_m_s",
+    "dist_enu_m_s2",
+)
+
+
+class StateLike(Protocol):
+    """What the record reads of ``sitl_shim.vehicle.VehicleState``."""
+
+    @property
+    def pos_enu_m(self) -> Any: ...
+    @property
+    def vel_enu_m_s(self) -> Any: ...
+    @property
+    def acc_enu_m_s2(self) -> Any: ...
+    @property
+    def cmd_accel_enu_m_s2(self) -> Any: ...
+    @property
+    def cmd_vel_enu_m_s(self) -> Any: ...
+    @property
+    def dist_enu_m_s2(self) -> Any: ...
+    @property
+    def custom_mode(self) -> int: ...
+    @property
+    def armed(self) -> bool: ...
+
+
+def _vec(x: Any) -> NDArray[np.float64]:
+    try:
+        a = np.asarray(x, dtype=float).reshape(3)
+    except (TypeError, ValueError):
+        a = np.full(3, np.nan)
+    return a
+
+
+class GroundTruth:
+    def __init__(self, ids: Sequence[int], meta: Mapping[str, Any] | None = None) -> None:
+        self.ids = tuple(int(i) for i in ids)
+        self.meta: dict[str, Any] = dict(meta or {})
+        self._t: list[float] = []
+        self._vec: dict[str, list[NDArray[np.float64]]] = {k: [] for k in VEC_FIELDS}
+        self._mode: list[list[int]] = []
+        self._armed: list[list[bool]] = []
+
+    def __len__(self) -> int:
+        return len(self._t)
+
+    def append(self, t_s: float, states: Sequence[StateLike]) -> None:
+        """One row: ``states`` in the order of ``ids``."""
+        if len(states) != len(self.ids):
+            raise ValueError(f"states: expected {len(self.ids)} snapshots, got {len(states)}")
+        self._t.append(float(t_s))
+        for k in VEC_FIELDS:
+            self._vec[k].append(np.stack([_vec(getattr(s, k)) for s in states]))
+        self._mode.append([int(s.custom_mode) & 0xFFFFFFFF for s in states])
+        self._armed.append([bool(s.armed) for s in states])
+
+    def arrays(self) -> dict[str, NDArray[Any]]:
+        n = len(self.ids)
+        out: dict[str, NDArray[Any]] = {
+            "t_s": np.asarray(self._t, dtype=float),
+            "ids": np.asarray(self.ids, dtype=np.int64),
+        }
+        for k in VEC_FIELDS:
+            rows = self._vec[k]
+            out[k] = np.stack(rows) if rows else np.zeros((0, n, 3))
+        out["custom_mode"] = np.asarray(self._mode, dtype=np.uint32).reshape(-1, n)
+        out["armed"] = np.asarray(self._armed, dtype=bool).reshape(-1, n)
+        out["meta_json"] = np.asarray(json.dumps(self.meta, sort_keys=True))
+        return out
+
+
+def write_npz_atomic(path: str | Path, arrays: Mapping[str, NDArray[Any]]) -> None:
+    """Write ``arrays`` as a compressed NPZ at exactly ``path`` (no suffix added), atomically."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez_compressed(f, **arrays)  # type: ignore[arg-type]
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, p)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+
+
+def read_npz(path: str | Path) -> dict[str, Any]:
+    """Load a record back: arrays plus ``meta`` (the decoded ``meta_json``)."""
+    with np.load(Path(path), allow_pickle=False) as z:
+        out: dict[str, Any] = {k: z[k] for k in z.files}
+    out["meta"] = json.loads(str(out["meta_json"]))
+    return out

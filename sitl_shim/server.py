@@ -1,0 +1,503 @@
+"""The shim process's asyncio wiring: N emulated PX4 vehicles, their UDP MAVLink endpoints, the
+bearing sensors on MQTT, the clock (realtime or lockstep) and the ground-truth record.
+
+Everything that decides lives in pure cores (``vehicle.Vehicle``, ``sensors.BearingSensors``,
+``clock.SimClock``, ``record.GroundTruth``); this module only moves bytes and time between
+them. One event loop, one thread: physics steps run in batches between socket callbacks, so a
+message is always handled at a well-defined sim time.
+
+Per sim tick (1 ms): bearing frames are measured at ``rates.sensing_hz`` (and the record gets
+a row), frames whose latency has elapsed are published, ``shim/status`` at ~2 Hz, then every
+vehicle steps its physics and emits its due telemetry. In lockstep the loop holds after
+publishing a frame until every armed OFFBOARD vehicle has answered it (``clock.SimClock``).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import aiomqtt
+import numpy as np
+
+from sitl_shim.clock import SimClock, missing_answers
+from sitl_shim.record import GroundTruth, write_npz_atomic
+from sitl_shim.sensors import BearingSensors, encode_frame
+from sitl_shim.udp import MavlinkCodec, MavlinkUdpEndpoint
+from sitl_shim.world_config import AgentSpec, WorldConfig
+
+log = logging.getLogger("sitl_shim")
+
+PHYSICS_DT_S = 0.001
+REMOTE_TO_LOCAL_OFFSET = 40  # PX4 SITL: sends from 14580+i to 14540+i
+
+
+class VehicleLike(Protocol):
+    """What the server uses of ``sitl_shim.vehicle.Vehicle`` (the per-vehicle pure core)."""
+
+    sysid: int
+
+    def handle(self, msg: Any, now_s: float) -> list[Any]: ...
+    def step(self, now_s: float, dt_s: float) -> None: ...
+    def telemetry_due(self, now_s: float) -> list[Any]: ...
+    def snapshot(self) -> Any: ...
+
+
+VehicleFactory = Callable[[WorldConfig, AgentSpec], VehicleLike]
+
+
+def default_vehicle_factory(world: WorldConfig, agent: AgentSpec) -> VehicleLike:
+    """Build ``sitl_shim.vehicle.Vehicle`` for one agent of the world."""
+    from sitl_shim.vehicle import Vehicle
+
+    kwargs: dict[str, Any] = {
+        "airborne": world.airborne,
+        "dynamics": world.dynamics_kind,
+        "disturbance": world.disturbance(agent.id),
+    }
+    if world.dynamics_kind == "quadrotor" and world.dynamics_params:
+        kwargs["quad_params"] = world.quad_params()
+    if world.px4_params:
+        kwargs["params"] = dict(world.px4_params)
+    v: VehicleLike = Vehicle(agent.instance, np.array(agent.initial_enu_m, dtype=float), **kwargs)
+    return v
+
+
+@dataclass(frozen=True)
+class ShimOptions:
+    """How to run a world. Ports: vehicle instance i binds ``base_port+40+i`` and streams to
+    ``base_port+i`` on ``host``."""
+
+    broker_host: str = "127.0.0.1"
+    broker_port: int = 1883
+    mqtt: bool = True
+    lockstep: bool = False
+    speed: float = 1.0
+    lockstep_timeout_s: float = 0.5
+    record_path: Path | None = None
+    record_every_s: float = 10.0  # wall clock
+    base_port: int = 14540
+    host: str = "127.0.0.1"
+    duration_s: float | None = None  # sim time; None: until stopped
+    status_hz: float = 2.0  # sim time
+    physics_hz: float = 250.0  # vehicle dynamics step (sim time; ticks stay 1 ms). The ideal
+    # model is exact for any step (setpoints are held between frames, and a step always ends on a
+    # sensor frame); the quadrotor's 0.12 s lag is well resolved at 4 ms.
+    max_batch_ticks: int = 50  # physics ticks between two looks at the sockets ...
+    max_batch_wall_s: float = 0.002  # ... or this much wall time (asyncio reads one datagram
+    # per socket per loop iteration, so the loop must come round often)
+
+
+@dataclass
+class ShimSummary:
+    sim_t_s: float = 0.0
+    wall_s: float = 0.0
+    frames: int = 0
+    lockstep_gates: int = 0
+    lockstep_timeouts: int = 0
+    mqtt: dict[str, int] = field(default_factory=dict)
+    udp: dict[int, dict[str, int]] = field(default_factory=dict)
+
+
+class MqttPublisher:
+    """Fire-and-forget QoS-0 publisher that survives broker loss.
+
+    ``publish`` never blocks: while disconnected (or if the queue is full) messages are dropped
+    and counted in ``stats["dropped"]``; ``run`` reconnects with a bounded backoff.
+    """
+
+    def __init__(self, host: str, port: int, identifier: str, max_queue: int = 10000) -> None:
+        self.host = host
+        self.port = port
+        self.identifier = identifier
+        self.connected = False
+        self._q: asyncio.Queue[tuple[str, bytes]] = asyncio.Queue(max_queue)
+        self.stats = {"published": 0, "dropped": 0, "connects": 0, "errors": 0}
+
+    def publish(self, topic: str, payload: bytes) -> bool:
+        if not self.connected:
+            self.stats["dropped"] += 1
+            return False
+        try:
+            self._q.put_nowait((topic, payload))
+        except asyncio.QueueFull:
+            self.stats["dropped"] += 1
+            return False
+        return True
+
+    def pending(self) -> int:
+        return self._q.qsize()
+
+    def _drop_queued(self) -> None:
+        while not self._q.empty():
+            self._q.get_nowait()
+            self.stats["dropped"] += 1
+
+    async def run(self) -> None:
+        """Connect, publish, reconnect; runs until cancelled."""
+        backoff_s = 0.1
+        while True:
+            try:
+                async with aiomqtt.Client(
+                    self.host, self.port, identifier=self.identifier, keepalive=5, timeout=2.0
+                ) as client:
+                    # a batch holds one frame per vehicle: not a "concerning" backlog
+                    client.pending_calls_threshold = 1000
+                    self.connected = True
+                    self.stats["connects"] += 1
+                    backoff_s = 0.1
+                    log.info("MQTT connected to %s:%d", self.host, self.port)
+                    while True:
+                        batch = [await self._q.get()]
+                        while not self._q.empty():
+                            batch.append(self._q.get_nowait())
+                        # one await per batch, not per message: aiomqtt waits for paho's
+                        # write callback, which costs event-loop turns the physics needs
+                        results = await asyncio.gather(
+                            *(client.publish(t, p, qos=0) for t, p in batch),
+                            return_exceptions=True,
+                        )
+                        for r in results:
+                            if isinstance(r, BaseException):
+                                self.stats["dropped"] += 1
+                            else:
+                                self.stats["published"] += 1
+                        for r in results:
+                            if isinstance(r, BaseException):
+                                raise r
+            except aiomqtt.MqttError as exc:
+                if self.connected or self.stats["errors"] == 0:
+                    log.warning(
+                        "MQTT broker %s:%d lost or unreachable: %s", self.host, self.port, exc
+                    )
+                self.stats["errors"] += 1
+            finally:
+                self.connected = False
+                self._drop_queued()
+            await asyncio.sleep(backoff_s)
+            backoff_s = min(2.0, backoff_s * 2)
+
+
+class Shim:
+    """A running world. ``await Shim(world, options).run(stop)``; ``ready`` is set once every
+    socket is bound. Read-only views (``t_s``, ``vehicles``, ``clock``) are for tests."""
+
+    def __init__(
+        self,
+        world: WorldConfig,
+        options: ShimOptions | None = None,
+        vehicle_factory: VehicleFactory | None = None,
+    ) -> None:
+        self.world = world
+        self.options = options or ShimOptions()
+        o = self.options
+        self.clock = SimClock(
+            lockstep=o.lockstep,
+            speed=o.speed,
+            timeout_s=o.lockstep_timeout_s,
+            wall0_s=time.monotonic(),
+        )
+        factory = vehicle_factory or default_vehicle_factory
+        self.ids = world.ids
+        self.vehicles: dict[int, VehicleLike] = {a.id: factory(world, a) for a in world.agents}
+        self.sensors = BearingSensors(
+            world.sensors, {i: world.neighbours(i) for i in self.ids}, seed=world.seed
+        )
+        self.record = GroundTruth(self.ids, self._meta())
+        self.endpoints: dict[int, MavlinkUdpEndpoint] = {}
+        self.mqtt = MqttPublisher(o.broker_host, o.broker_port, f"sitl-shim-{world.fleet}")
+        self.ready = asyncio.Event()
+        self._wake = asyncio.Event()
+        self._frame_index = 0
+        self._next_frame_tick = 0
+        self._ticks_per_step = max(1, round(1000.0 / self.options.physics_hz))
+        self._unstepped_ticks = 0
+        self._next_status_tick = 0
+        self._events_done_tick = -1
+        self._status_period_ticks = max(1, round(1000.0 / o.status_hz))
+        self._last_modes: dict[int, tuple[str, bool]] = {}
+        self._write_task: asyncio.Task[None] | None = None
+        self._last_overrun_log = -1e9
+
+    # -- views ------------------------------------------------------------------------------
+    @property
+    def t_s(self) -> float:
+        return self.clock.t_s
+
+    def _meta(self) -> dict[str, Any]:
+        w, o = self.world, self.options
+        return {
+            "scenario": w.name,
+            "fleet": w.fleet,
+            "dynamics": w.dynamics_kind,
+            "spawn": w.spawn,
+            "seed": w.seed,
+            "lockstep": o.lockstep,
+            "speed": o.speed,
+            "lockstep_timeouts": 0,
+            "sensing_hz": w.sensing_hz,
+            "roles": {str(a.id): a.role for a in w.agents},
+            "sensors": {
+                "noise_deg": w.sensors.noise_deg,
+                "latency_s": w.sensors.latency_s,
+                "dropout": w.sensors.dropout,
+                "max_range_m": w.sensors.max_range_m,
+            },
+        }
+
+    # -- lifecycle --------------------------------------------------------------------------
+    async def run(self, stop: asyncio.Event | None = None) -> ShimSummary:
+        stop = stop or asyncio.Event()
+        o = self.options
+        wall0 = time.monotonic()
+        mqtt_task: asyncio.Task[None] | None = None
+        try:
+            for a in self.world.agents:
+                local = (o.host, o.base_port + REMOTE_TO_LOCAL_OFFSET + a.instance)
+                remote = (o.host, o.base_port + a.instance)
+                self.endpoints[a.id] = await MavlinkUdpEndpoint.open(
+                    MavlinkCodec(a.id), local, remote, self._handler(a.id)
+                )
+            if o.mqtt:
+                mqtt_task = asyncio.create_task(self.mqtt.run(), name="sitl-shim-mqtt")
+            self.clock.reanchor(time.monotonic())
+            self.ready.set()
+            log.info(
+                "%d vehicles up (fleet %s, %s, %s), UDP %d..%d -> %d..%d",
+                len(self.ids),
+                self.world.fleet,
+                self.world.dynamics_kind,
+                "lockstep" if o.lockstep else f"realtime x{o.speed:g}",
+                o.base_port + REMOTE_TO_LOCAL_OFFSET,
+                o.base_port + REMOTE_TO_LOCAL_OFFSET + max(a.instance for a in self.world.agents),
+                o.base_port,
+                o.base_port + max(a.instance for a in self.world.agents),
+            )
+            await self._loop(stop)
+        finally:
+            if self._write_task is not None:
+                with contextlib.suppress(Exception):
+                    await self._write_task
+            self._write_record()
+            for ep in self.endpoints.values():
+                ep.close()
+            if mqtt_task is not None:
+                # give queued frames a moment to leave, then stop
+                deadline = time.monotonic() + 0.5
+                while self.mqtt.connected and self.mqtt.pending() and (time.monotonic() < deadline):
+                    await asyncio.sleep(0.01)
+                mqtt_task.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await mqtt_task
+        return self.summary(time.monotonic() - wall0)
+
+    def summary(self, wall_s: float = 0.0) -> ShimSummary:
+        return ShimSummary(
+            sim_t_s=self.clock.t_s,
+            wall_s=wall_s,
+            frames=self._frame_index,
+            lockstep_gates=self.clock.gates,
+            lockstep_timeouts=self.clock.timeouts,
+            mqtt=dict(self.mqtt.stats),
+            udp={i: {**ep.codec.stats, **ep.stats} for i, ep in self.endpoints.items()},
+        )
+
+    # -- MAVLink in ---------------------------------------------------------------------------
+    def _handler(self, vid: int) -> Callable[[Any, tuple[str, int]], list[Any]]:
+        vehicle = self.vehicles[vid]
+
+        def handle(msg: Any, addr: tuple[str, int]) -> list[Any]:
+            replies = vehicle.handle(msg, self.clock.t_s)
+            if self.clock.gate is not None:
+                self._wake.set()
+            return replies
+
+        return handle
+
+    # -- the loop ----------------------------------------------------------------------------
+    def _gated(self, snaps: Mapping[int, Any]) -> list[int]:
+        return [i for i, s in snaps.items() if s.in_offboard and s.armed]
+
+    def _snapshots(self) -> dict[int, Any]:
+        return {i: v.snapshot() for i, v in self.vehicles.items()}
+
+    async def _loop(self, stop: asyncio.Event) -> None:
+        o = self.options
+        end_tick = None if o.duration_s is None else round(o.duration_s * 1000.0)
+        last_write = time.monotonic()
+        while not stop.is_set():
+            wall = time.monotonic()
+            if o.record_path is not None and wall - last_write >= o.record_every_s:
+                last_write = wall
+                self._write_record_soon()
+            snaps = self._snapshots()
+            if self.clock.gate is not None:
+                last_sp = {i: s.last_setpoint_time_boot_ms for i, s in snaps.items()}
+                frame_ms = self.clock.gate.frame_ms
+                missing = missing_answers(last_sp, self._gated(snaps), frame_ms)
+                verdict = self.clock.poll(wall, missing)
+                if not verdict.open:
+                    self._wake.clear()
+                    with contextlib.suppress(TimeoutError):
+                        await asyncio.wait_for(self._wake.wait(), min(verdict.wait_s, 0.05))
+                    continue
+                if verdict.timed_out:
+                    self.record.meta["lockstep_timeouts"] = self.clock.timeouts
+                    log.warning(
+                        "lockstep timeout #%d at t=%.3f s: no setpoint for frame %d ms from %s",
+                        self.clock.timeouts,
+                        self.clock.t_s,
+                        frame_ms,
+                        list(verdict.missing),
+                    )
+            if end_tick is not None and self.clock.tick >= end_tick:
+                self._tick_events()
+                break
+            overruns = self.clock.overruns
+            target = self.clock.target_tick(wall, bool(self._gated(snaps)))
+            if self.clock.overruns > overruns and wall - self._last_overrun_log >= 10.0:
+                self._last_overrun_log = wall
+                log.warning(
+                    "t=%.3f s: the simulation cannot keep %gx real time on this machine "
+                    "(%d vehicles); it runs as fast as it can",
+                    self.clock.t_s,
+                    o.speed,
+                    len(self.vehicles),
+                )
+            n = min(target - self.clock.tick, o.max_batch_ticks)
+            if end_tick is not None:
+                n = min(n, end_tick - self.clock.tick)
+            if n <= 0:
+                await asyncio.sleep(max(0.0005, 0.001 / o.speed))
+                continue
+            budget_end = time.monotonic() + o.max_batch_wall_s
+            for _ in range(n):
+                if self._tick_events():
+                    break
+                self._physics_step()
+                if time.monotonic() >= budget_end:
+                    break
+            await asyncio.sleep(0)
+
+    def _tick_events(self) -> bool:
+        """Sensor frame, publications and status at the current tick (once per tick). True if
+        the lockstep gate now holds the sim at this tick."""
+        tick = self.clock.tick
+        if self._events_done_tick == tick:
+            return False
+        self._events_done_tick = tick
+        snaps: dict[int, Any] | None = None
+        if tick >= self._next_frame_tick:
+            snaps = self._snapshots()
+            self.sensors.measure(tick, {i: np.asarray(s.pos_enu_m) for i, s in snaps.items()})
+            self.record.append(tick / 1000.0, [snaps[i] for i in self.ids])
+            self._frame_index += 1
+            self._next_frame_tick = round(self._frame_index * 1000.0 / self.world.sensing_hz)
+            self._log_transitions(snaps)
+        published_ms = None
+        for fr in self.sensors.due(tick):
+            self.mqtt.publish(f"swarm/{self.world.fleet}/{fr.id}/bearings", encode_frame(fr))
+            published_ms = fr.t_ms
+        if tick >= self._next_status_tick:
+            self._next_status_tick = tick + self._status_period_ticks
+            snaps = snaps or self._snapshots()
+            self.mqtt.publish(f"swarm/{self.world.fleet}/shim/status", self._status(snaps))
+        if published_ms is not None and self.clock.lockstep:
+            snaps = snaps or self._snapshots()
+            if self._gated(snaps):
+                self.clock.hold(published_ms, time.monotonic())
+                return True
+        return False
+
+    def _physics_step(self) -> None:
+        """One 1 ms tick. Vehicles step every ``physics_hz`` period and always at the tick of a
+        sensor frame (so a frame sees positions at exactly its time); telemetry every tick."""
+        tick1 = self.clock.tick + 1
+        now_s = tick1 / 1000.0
+        self._unstepped_ticks += 1
+        if self._unstepped_ticks >= self._ticks_per_step or tick1 >= self._next_frame_tick:
+            dt_s = self._unstepped_ticks * PHYSICS_DT_S
+            self._unstepped_ticks = 0
+            for v in self.vehicles.values():
+                v.step(now_s, dt_s)
+        self.clock.advance(1)
+        for i, v in self.vehicles.items():
+            msgs = v.telemetry_due(now_s)
+            if msgs:
+                self.endpoints[i].send(msgs)
+
+    def _status(self, snaps: Mapping[int, Any]) -> bytes:
+        doc = {
+            "v": 1,
+            "t_s": self.clock.t_s,
+            "lockstep": self.clock.lockstep,
+            "timeouts": self.clock.timeouts,
+            "mqtt_dropped": self.mqtt.stats["dropped"],
+            "vehicles": {
+                str(i): {
+                    "mode": s.mode_name,
+                    "armed": bool(s.armed),
+                    "pos": [round(float(x), 4) for x in s.pos_enu_m],
+                }
+                for i, s in snaps.items()
+            },
+        }
+        return json.dumps(doc, separators=(",", ":")).encode()
+
+    def _log_transitions(self, snaps: Mapping[int, Any]) -> None:
+        for i, s in snaps.items():
+            cur = (str(s.mode_name), bool(s.armed))
+            if self._last_modes.get(i) != cur:
+                self._last_modes[i] = cur
+                log.info(
+                    "t=%.3f s vehicle %d: %s, %s",
+                    self.clock.t_s,
+                    i,
+                    cur[0],
+                    "armed" if cur[1] else "disarmed",
+                )
+
+    # -- record -----------------------------------------------------------------------------
+    def _write_record(self) -> None:
+        if self.options.record_path is None:
+            return
+        self.record.meta["lockstep_timeouts"] = self.clock.timeouts
+        self.record.meta["mqtt_dropped"] = self.mqtt.stats["dropped"]
+        try:
+            write_npz_atomic(self.options.record_path, self.record.arrays())
+        except OSError as exc:
+            log.error("cannot write the record %s: %s", self.options.record_path, exc)
+
+    def _write_record_soon(self) -> None:
+        if self._write_task is not None and not self._write_task.done():
+            return
+        self.record.meta["lockstep_timeouts"] = self.clock.timeouts
+        self.record.meta["mqtt_dropped"] = self.mqtt.stats["dropped"]
+        arrays = self.record.arrays()
+        path = self.options.record_path
+        assert path is not None
+
+        async def write() -> None:
+            try:
+                await asyncio.to_thread(write_npz_atomic, path, arrays)
+            except OSError as exc:
+                log.error("cannot write the record %s: %s", path, exc)
+
+        self._write_task = asyncio.create_task(write())
+
+
+async def run_shim(
+    world: WorldConfig,
+    options: ShimOptions | None = None,
+    stop: asyncio.Event | None = None,
+    vehicle_factory: VehicleFactory | None = None,
+) -> ShimSummary:
+    """Run a world until ``stop`` is set (or ``options.duration_s`` of sim time)."""
+    return await Shim(world, options, vehicle_factory).run(stop)

@@ -1,0 +1,170 @@
+"""One vehicle's MAVLink 2 endpoint on UDP, as PX4 SITL's onboard link: bound to
+``127.0.0.1:local_port`` (14580+i), streaming to ``remote`` (14540+i) without waiting for a
+peer, and answering every message to whoever sent it.
+
+``MavlinkCodec`` is the sans-I/O part: a pymavlink ``MAVLink`` object used as a codec (own
+sequence number per vehicle, robust parsing). Each datagram is parsed on its own: bytes left
+over from a truncated frame are dropped with the datagram instead of swallowing the next one.
+Garbage never raises: bad frames, unknown message ids and handler errors are counted in
+``stats``. ``MavlinkUdpEndpoint`` is the thin asyncio transport around it.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import socket
+from collections.abc import Callable, Iterable
+from typing import Any
+
+from pymavlink.dialects.v20 import common as mavlink
+
+log = logging.getLogger("sitl_shim.udp")
+
+Address = tuple[str, int]
+Handler = Callable[[Any, Address], Iterable[Any]]  # message, sender -> replies
+
+
+class MavlinkCodec:
+    """Encode our messages as ``sysid``/compid 1 and decode datagrams into messages."""
+
+    def __init__(self, sysid: int, compid: int = 1) -> None:
+        self.sysid = sysid
+        self.compid = compid
+        self._tx = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+        self._rx = self._new_rx()
+        self.stats = {
+            "rx_bytes": 0,
+            "rx_msgs": 0,
+            "rx_bad": 0,
+            "rx_unknown": 0,
+            "tx_msgs": 0,
+            "tx_errors": 0,
+        }
+
+    @staticmethod
+    def _new_rx() -> Any:
+        rx = mavlink.MAVLink(None)
+        rx.robust_parsing = True
+        return rx
+
+    def encode(self, msg: Any) -> bytes | None:
+        """Frame ``msg`` with our ids and the next sequence number; None (counted) if the
+        message cannot be packed (e.g. a value out of its field's range)."""
+        try:
+            buf = bytes(msg.pack(self._tx))
+        except Exception as exc:  # struct.error, TypeError, ... from a bad field value
+            self.stats["tx_errors"] += 1
+            log.debug("cannot pack %s: %s", getattr(msg, "name", msg), exc)
+            return None
+        self._tx.seq = (self._tx.seq + 1) % 256
+        self.stats["tx_msgs"] += 1
+        return buf
+
+    def decode(self, data: bytes) -> list[Any]:
+        """Messages of known ids found in one datagram (bad data and unknown ids counted)."""
+        self.stats["rx_bytes"] += len(data)
+        if self._rx.buf_len() > 0:  # a truncated frame from the last datagram
+            self._rx = self._new_rx()
+        try:
+            msgs = self._rx.parse_buffer(data) or []
+        except Exception:  # robust parsing should not raise; never let it escape anyway
+            self.stats["rx_bad"] += 1
+            self._rx = self._new_rx()
+            return []
+        out = []
+        for m in msgs:
+            if isinstance(m, mavlink.MAVLink_bad_data):
+                self.stats["rx_bad"] += 1
+            elif isinstance(m, mavlink.MAVLink_unknown):
+                self.stats["rx_unknown"] += 1
+            else:
+                out.append(m)
+        self.stats["rx_msgs"] += len(out)
+        return out
+
+
+class MavlinkUdpEndpoint:
+    """Thin transport: datagrams in -> ``handler(msg, sender)`` -> replies to the sender.
+
+    A non-blocking socket read with ``loop.add_reader`` that drains up to ``MAX_READ_BURST``
+    datagrams per wake-up (asyncio's datagram transport reads one per loop turn, too few when
+    the loop is busy with physics), with a large receive buffer."""
+
+    MAX_READ_BURST = 512
+    RCVBUF_BYTES = 1 << 20
+
+    def __init__(
+        self, codec: MavlinkCodec, sock: socket.socket, remote: Address, handler: Handler
+    ) -> None:
+        self.codec = codec
+        self.sock = sock
+        self.remote = remote
+        self.handler = handler
+        self.closed = False
+        self.stats = {"rx_datagrams": 0, "handler_errors": 0, "send_errors": 0}
+
+    @classmethod
+    async def open(
+        cls, codec: MavlinkCodec, local: Address, remote: Address, handler: Handler
+    ) -> MavlinkUdpEndpoint:
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            sock.setblocking(False)
+            with contextlib.suppress(OSError):
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, cls.RCVBUF_BYTES)
+            sock.bind(local)
+        except OSError:
+            sock.close()
+            raise
+        ep = cls(codec, sock, remote, handler)
+        asyncio.get_running_loop().add_reader(sock.fileno(), ep._on_readable)
+        return ep
+
+    def _on_readable(self) -> None:
+        for _ in range(self.MAX_READ_BURST):
+            try:
+                data, addr = self.sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:  # e.g. ECONNREFUSED from an earlier ICMP: not our problem
+                self.stats["send_errors"] += 1
+                continue
+            self.datagram_received(data, addr)
+
+    def datagram_received(self, data: bytes, addr: Address) -> None:
+        self.stats["rx_datagrams"] += 1
+        for msg in self.codec.decode(data):
+            try:
+                replies = list(self.handler(msg, addr))
+            except Exception:
+                self.stats["handler_errors"] += 1
+                if self.stats["handler_errors"] <= 5:
+                    log.exception(
+                        "sysid %d: handler failed on %s", self.codec.sysid, msg.get_type()
+                    )
+                continue
+            self.send(replies, (addr[0], addr[1]))
+
+    def send(self, msgs: Iterable[Any], addr: Address | None = None) -> None:
+        """Send ``msgs`` to ``addr`` (default: the configured remote); never blocks."""
+        if self.closed:
+            return
+        dest = addr or self.remote
+        for m in msgs:
+            buf = self.codec.encode(m)
+            if buf is None:
+                continue
+            try:
+                self.sock.sendto(buf, dest)
+            except OSError:  # buffer full, or nobody listening (ICMP): dropped, as UDP does
+                self.stats["send_errors"] += 1
+
+    def close(self) -> None:
+        if self.closed:
+            return
+        self.closed = True
+        with contextlib.suppress(Exception):
+            asyncio.get_running_loop().remove_reader(self.sock.fileno())
+        self.sock.close()

@@ -1,0 +1,85 @@
+"""A real third-party client flies one shim vehicle: MAVSDK-Python 4.x (native binding) arms,
+takes off, flies offboard with set_acceleration_ned, loses its setpoints (failsafe), lands and
+disarms."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from collections.abc import Awaitable, Callable
+from typing import Any
+
+import pytest
+
+from sitl_shim.server import ShimOptions
+from tests.shim_support import free_udp_base_port, running_shim, small_world
+
+pytestmark = pytest.mark.integration
+
+mavsdk = pytest.importorskip("mavsdk.asyncio")
+
+
+async def _until(
+    probe: Callable[[], Awaitable[Any]], cond: Callable[[Any], bool], timeout_s: float
+) -> Any:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        v = await probe()
+        if cond(v):
+            return v
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"condition not met within {timeout_s} s (last: {v!r})")
+        await asyncio.sleep(0.05)
+
+
+async def test_mavsdk_flies_a_shim_vehicle() -> None:
+    from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+    from mavsdk.asyncio.plugins.action import ActionAsync
+    from mavsdk.asyncio.plugins.offboard import AccelerationNed, OffboardAsync
+    from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync
+
+    world = small_world(1, ("spawn=ground",))
+    base = free_udp_base_port(1)
+    async with running_shim(world, ShimOptions(mqtt=False, base_port=base, speed=2.0)) as shim:
+        cfg = Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER)
+        async with Mavsdk(cfg) as sdk:
+            await sdk.add_any_connection(f"udpin://127.0.0.1:{base}")
+            system = await sdk.first_autopilot(timeout_s=10.0)
+            assert system is not None
+            action, tel = ActionAsync(system), TelemetryAsync(system)
+            offboard = OffboardAsync(system)
+
+            async def pv() -> Any:
+                return (await tel.position_velocity_ned()).position
+
+            await _until(tel.flight_mode, lambda m: m == FlightMode.HOLD, 5.0)
+            await action.arm()
+            await _until(tel.armed, bool, 3.0)
+            await action.takeoff()
+            await _until(tel.flight_mode, lambda m: m == FlightMode.TAKEOFF, 3.0)
+            await _until(tel.flight_mode, lambda m: m == FlightMode.HOLD, 15.0)
+            await asyncio.sleep(0.5)  # settle in Hold
+            p0 = await pv()
+            assert -p0.down_m == pytest.approx(2.5, abs=0.2)
+
+            # offboard, accelerating north at 0.5 m/s² (afz = 0: hover)
+            await offboard.set_acceleration_ned(AccelerationNed(0.5, 0.0, 0.0))
+            await offboard.start()
+            await _until(tel.flight_mode, lambda m: m == FlightMode.OFFBOARD, 3.0)
+            t0 = shim.t_s
+            await asyncio.sleep(1.5)
+            p1 = await pv()
+            dt = shim.t_s - t0
+            moved_n = p1.north_m - p0.north_m
+            assert moved_n > 0.25 * 0.5 * dt**2  # north, as commanded (ideal: ½ a t²)
+            assert abs(p1.east_m - p0.east_m) < 0.05
+            assert abs(p1.down_m - p0.down_m) < 0.3  # nothing holds altitude under accel only
+
+            # stop the setpoint stream without leaving OFFBOARD: the offboard-loss failsafe
+            # (COM_OBL_RC_ACT 0 without RC: descend and land, reported as LAND)
+            offboard.destroy()
+            await _until(tel.flight_mode, lambda m: m == FlightMode.LAND, 4.0)
+            await _until(tel.armed, lambda a: not a, 25.0)  # touchdown, auto-disarm
+            pos = await pv()
+            assert pos.down_m == pytest.approx(0.0, abs=0.05)
+            assert moved_n > 0.3
