@@ -26,6 +26,7 @@ from typing import Any, Protocol
 
 import aiomqtt
 import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
 
 from sitl_shim.clock import SimClock, missing_answers
 from sitl_shim.record import GroundTruth, write_npz_atomic
@@ -48,6 +49,7 @@ class VehicleLike(Protocol):
     def step(self, now_s: float, dt_s: float) -> None: ...
     def telemetry_due(self, now_s: float) -> list[Any]: ...
     def snapshot(self) -> Any: ...
+    def build(self, msg_id: int, now_s: float) -> Any: ...
 
 
 VehicleFactory = Callable[[WorldConfig, AgentSpec], VehicleLike]
@@ -332,8 +334,15 @@ class Shim:
         o = self.options
         end_tick = None if o.duration_s is None else round(o.duration_s * 1000.0)
         last_write = time.monotonic()
+        last_heartbeat_wall = last_write
         while not stop.is_set():
             wall = time.monotonic()
+            if wall - last_heartbeat_wall >= 1.0:
+                # The autopilot process is alive even when lockstep holds sim time (or the sim
+                # runs slower than real time): a heartbeat at least once per wall second, so
+                # that a companion's link-loss timeout measures the link, not the sim speed.
+                last_heartbeat_wall = wall
+                self._wall_heartbeats()
             if o.record_path is not None and wall - last_write >= o.record_every_s:
                 last_write = wall
                 self._write_record_soon()
@@ -415,6 +424,13 @@ class Shim:
                 self.clock.hold(published_ms, time.monotonic())
                 return True
         return False
+
+    def _wall_heartbeats(self) -> None:
+        now_s = self.clock.t_s
+        for i, v in self.vehicles.items():
+            hb = v.build(mavlink.MAVLINK_MSG_ID_HEARTBEAT, now_s)
+            if hb is not None:
+                self.endpoints[i].send([hb])
 
     def _physics_step(self) -> None:
         """One 1 ms tick. Vehicles step every ``physics_hz`` period and always at the tick of a
