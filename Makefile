@@ -21,7 +21,7 @@ mosquitto:
 	  || { echo "error: mosquitto is needed by the tests; install it (apt-get install mosquitto)"; exit 1; }; }
 
 demo: $(STAMP)
-	$(VENV)/bin/fleet lab configs/paper10.yaml --controller both --plot out/demo --json out/demo/summary.json
+	$(VENV)/bin/fleet run configs/paper10.yaml --controller both --out out/demo
 
 # pytest exits 5 when it collected no test: that is a failure here, not a pass.
 test: $(STAMP) mosquitto

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from companion.controllers import ControlOutput, Controller
+from companion.controllers import Controller, ControlOutput
 from companion.estimators import RateEstimator
 
 FloatArray = NDArray[np.float64]
@@ -57,7 +57,9 @@ class BearingFollower:
         self._g_star = np.array([np.asarray(desired[j], dtype=float) for j in self.neighbours])
         self.controller = controller
         self._make_est = estimator_factory
-        self.estimators: dict[int, RateEstimator] = {j: estimator_factory() for j in self.neighbours}
+        self.estimators: dict[int, RateEstimator] = {
+            j: estimator_factory() for j in self.neighbours
+        }
         self.stale_after_s = stale_after_s
 
     def reset(self) -> None:

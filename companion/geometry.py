@@ -56,7 +56,7 @@ def edge_bearings(p: FloatArray, edges: Sequence[Edge]) -> FloatArray:
 
 
 def incidence_matrix(n: int, edges: Sequence[Edge]) -> FloatArray:
-    """Oriented incidence ``H`` (m × n): ``-1`` at the tail i, ``+1`` at the head j of edge (i, j)."""
+    """Oriented incidence ``H`` (m × n): ``-1`` at the tail i, ``+1`` at the head j of (i, j)."""
     h = np.zeros((len(edges), n))
     for k, (i, j) in enumerate(edges):
         h[k, i] = -1.0
@@ -110,7 +110,11 @@ def laplacian_blocks(
     Naming follows the usage ``p_f* = −B_ff⁻¹ B_fl p_l``: ``B_fl`` has follower rows and leader
     columns.
     """
-    li = np.concatenate([np.arange(3 * a, 3 * a + 3) for a in leaders]) if leaders else np.array([], int)
+    li = (
+        np.concatenate([np.arange(3 * a, 3 * a + 3) for a in leaders])
+        if leaders
+        else np.array([], int)
+    )
     fi = (
         np.concatenate([np.arange(3 * a, 3 * a + 3) for a in followers])
         if followers
@@ -134,7 +138,8 @@ def target_follower_positions(
 
 
 def follower_error(
-    g: dict[int, FloatArray] | Sequence[FloatArray], g_star: dict[int, FloatArray] | Sequence[FloatArray]
+    g: dict[int, FloatArray] | Sequence[FloatArray],
+    g_star: dict[int, FloatArray] | Sequence[FloatArray],
 ) -> FloatArray:
     """Per-follower bearing error ``e_i = −Σ_j (g_ij − g*_ij)`` over the neighbours given."""
     if isinstance(g, dict):

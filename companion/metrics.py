@@ -19,6 +19,12 @@ FloatArray = NDArray[np.float64]
 
 CONVERGED_EM = 0.01
 
+# The paper's Table II: min / median / max of e_m over t in [15, 100] s (paper10 only).
+PAPER_TABLE_II: dict[str, dict[str, float]] = {
+    "sta": {"min": 0.0014, "median": 0.0036, "max": 0.0070},
+    "pd": {"min": 0.0040, "median": 0.0081, "max": 0.0316},
+}
+
 
 def e_m_series(
     positions: FloatArray, edges: Sequence[tuple[int, int]], g_star: FloatArray, n_followers: int
@@ -48,7 +54,9 @@ def table_ii(t_s: FloatArray, e_m: FloatArray, window_s: tuple[float, float]) ->
     return {"min": float(np.min(w)), "median": float(np.median(w)), "max": float(np.max(w))}
 
 
-def time_to_converge(t_s: FloatArray, e_m: FloatArray, threshold: float = CONVERGED_EM) -> float | None:
+def time_to_converge(
+    t_s: FloatArray, e_m: FloatArray, threshold: float = CONVERGED_EM
+) -> float | None:
     """First time e_m drops below ``threshold``; None if it never does."""
     idx = np.nonzero(np.asarray(e_m) < threshold)[0]
     return float(np.asarray(t_s)[idx[0]]) if idx.size else None
@@ -61,7 +69,7 @@ def target_positions(
     leaders: Sequence[int],
     followers: Sequence[int],
 ) -> FloatArray:
-    """``p_f*(t) = −B_ff⁻¹ B_fl p_l(t)`` for each time (B from the desired bearings), (T, n_f, 3)."""
+    """``p_f*(t) = −B_ff⁻¹ B_fl p_l(t)`` at each time, B from the desired bearings: (T, n_f, 3)."""
     lap = geometry.bearing_laplacian(desired, edges)
     _, _, b_fl, b_ff = geometry.laplacian_blocks(lap, leaders, followers)
     pos = np.asarray(positions, dtype=float)
@@ -70,7 +78,9 @@ def target_positions(
     return np.asarray(pf.reshape(pos.shape[0], len(followers), 3), dtype=float)
 
 
-def position_error(positions: FloatArray, targets: FloatArray, followers: Sequence[int]) -> FloatArray:
+def position_error(
+    positions: FloatArray, targets: FloatArray, followers: Sequence[int]
+) -> FloatArray:
     """RMS over followers of |p_i − p_i*| [m] at each time."""
     d = np.asarray(positions)[:, list(followers), :] - targets
     return np.asarray(np.sqrt(np.mean(np.sum(d * d, axis=2), axis=1)), dtype=float)

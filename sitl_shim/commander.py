@@ -161,30 +161,64 @@ def _always(s: CommanderState, e: Event, f: Facts) -> bool:
 
 RULES: tuple[Rule, ...] = (
     # --- mode selection ---------------------------------------------------------------------
-    Rule(Ev.SET_MODE, lambda s, e, f: e.mode is None, Result.ACCEPTED, None,
-         "no mode named: accepted without effect"),
-    Rule(Ev.SET_MODE, lambda s, e, f: s.terminated, Result.TEMPORARILY_REJECTED, None,
-         "never leaves termination"),
-    Rule(Ev.SET_MODE, lambda s, e, f: e.mode == NavState.OFFBOARD and not f.offboard_stream,
-         Result.ACCEPTED, None, "offboard without a setpoint stream: ACK accepted, no change"),
-    Rule(Ev.SET_MODE, lambda s, e, f: not s.armed, Result.ACCEPTED, _select,
-         "always allowed while disarmed"),
-    Rule(Ev.SET_MODE, lambda s, e, f: e.mode is not None and can_run(e.mode, f),
-         Result.ACCEPTED, _select, "mode can run"),
+    Rule(
+        Ev.SET_MODE,
+        lambda s, e, f: e.mode is None,
+        Result.ACCEPTED,
+        None,
+        "no mode named: accepted without effect",
+    ),
+    Rule(
+        Ev.SET_MODE,
+        lambda s, e, f: s.terminated,
+        Result.TEMPORARILY_REJECTED,
+        None,
+        "never leaves termination",
+    ),
+    Rule(
+        Ev.SET_MODE,
+        lambda s, e, f: e.mode == NavState.OFFBOARD and not f.offboard_stream,
+        Result.ACCEPTED,
+        None,
+        "offboard without a setpoint stream: ACK accepted, no change",
+    ),
+    Rule(
+        Ev.SET_MODE,
+        lambda s, e, f: not s.armed,
+        Result.ACCEPTED,
+        _select,
+        "always allowed while disarmed",
+    ),
+    Rule(
+        Ev.SET_MODE,
+        lambda s, e, f: e.mode is not None and can_run(e.mode, f),
+        Result.ACCEPTED,
+        _select,
+        "mode can run",
+    ),
     # (armed and the mode cannot run: no rule → TEMPORARILY_REJECTED)
     # --- arming -----------------------------------------------------------------------------
     Rule(Ev.ARM, lambda s, e, f: s.armed, Result.ACCEPTED, None, "already armed"),
-    Rule(Ev.ARM, lambda s, e, f: not s.terminated and can_arm_in(s.intended, f),
-         Result.ACCEPTED, _arm, "arming checks pass"),
+    Rule(
+        Ev.ARM,
+        lambda s, e, f: not s.terminated and can_arm_in(s.intended, f),
+        Result.ACCEPTED,
+        _arm,
+        "arming checks pass",
+    ),
     # (mode prevents arming, needs RC, or OFFBOARD without a stream → TEMPORARILY_REJECTED)
-    Rule(Ev.DISARM, lambda s, e, f: not s.armed or f.landed, Result.ACCEPTED, _disarm,
-         "landed"),
+    Rule(Ev.DISARM, lambda s, e, f: not s.armed or f.landed, Result.ACCEPTED, _disarm, "landed"),
     # (in the air → TEMPORARILY_REJECTED "Disarming denied: not landed")
     Rule(Ev.FORCE_DISARM, _always, Result.ACCEPTED, _disarm, "forced"),
     Rule(Ev.AUTO_DISARM, _always, Result.ACCEPTED, _disarm, "land detector / timeout"),
     # --- navigator --------------------------------------------------------------------------
-    Rule(Ev.TAKEOFF_DONE, lambda s, e, f: s.intended == NavState.AUTO_TAKEOFF,
-         Result.ACCEPTED, _takeoff_done, "takeoff complete → Hold"),
+    Rule(
+        Ev.TAKEOFF_DONE,
+        lambda s, e, f: s.intended == NavState.AUTO_TAKEOFF,
+        Result.ACCEPTED,
+        _takeoff_done,
+        "takeoff complete → Hold",
+    ),
 )
 
 

@@ -62,7 +62,11 @@ PX4_PARAMS: tuple[ParamSpec, ...] = (
     _f("COM_DISARM_PRFLT", 10.0, -1.0, 20.0, "s", "auto-disarm if no takeoff after arming"),
     _f("COM_OF_LOSS_T", 1.0, 0.0, 60.0, "s", "offboard loss timeout"),
     _i(
-        "COM_OBL_RC_ACT", 0, 0, 7, "",
+        "COM_OBL_RC_ACT",
+        0,
+        0,
+        7,
+        "",
         "offboard loss action: 0 Position, 1 Altitude, 2 Manual, 3 Return, 4 Land, 5 Hold, "
         "6 Terminate, 7 Disarm",
     ),

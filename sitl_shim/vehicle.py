@@ -257,8 +257,10 @@ class Vehicle:
             self._count("failsafe_disarm")
         if failsafe_wants_terminate(self.cmdr, facts) and not self.cmdr.terminated:
             self.cmdr = CommanderState(
-                armed=self.cmdr.armed, intended=NavState.TERMINATION,
-                after_disarm=NavState.TERMINATION, terminated=True,
+                armed=self.cmdr.armed,
+                intended=NavState.TERMINATION,
+                after_disarm=NavState.TERMINATION,
+                terminated=True,
             )
             self._count("failsafe_terminate")
         nav = nav_state(self.cmdr, facts)
@@ -276,9 +278,7 @@ class Vehicle:
             self._land_xy_m = p[:2].copy()
         elif nav == NavState.AUTO_TAKEOFF:
             self._land_xy_m = p[:2].copy()
-            self._takeoff_alt_m = max(
-                p[2], self.home_enu_m[2] + self.params.get("MIS_TAKEOFF_ALT")
-            )
+            self._takeoff_alt_m = max(p[2], self.home_enu_m[2] + self.params.get("MIS_TAKEOFF_ALT"))
         elif nav == NavState.AUTO_RTL:
             self._rtl_descending = False
             self._hold_enu_m = p.copy()
@@ -777,8 +777,22 @@ class Vehicle:
             c, s = math.cos(m.yaw_rad), math.sin(m.yaw_rad)
             fx, fy = c * f_ned[0] + s * f_ned[1], -s * f_ned[0] + c * f_ned[1]
             return mavlink2.MAVLink_highres_imu_message(
-                tus, fx, fy, f_ned[2], rr, pr, yr, 0.2, 0.0, 0.4, 1013.25, 0.0,
-                HOME_ALT_M + m.pos_enu_m[2], 25.0, 0x1FFF, 0,
+                tus,
+                fx,
+                fy,
+                f_ned[2],
+                rr,
+                pr,
+                yr,
+                0.2,
+                0.0,
+                0.4,
+                1013.25,
+                0.0,
+                HOME_ALT_M + m.pos_enu_m[2],
+                25.0,
+                0x1FFF,
+                0,
             )
         if msg_id == mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
             return mavlink2.MAVLink_local_position_ned_message(tbm, *p_ned, *v_ned)
@@ -788,9 +802,20 @@ class Vehicle:
             c, s = math.cos(m.yaw_rad), math.sin(m.yaw_rad)
             vb = [c * v_ned[0] + s * v_ned[1], -s * v_ned[0] + c * v_ned[1], v_ned[2]]
             return mavlink2.MAVLink_odometry_message(
-                tus, mavlink2.MAV_FRAME_LOCAL_NED, mavlink2.MAV_FRAME_BODY_FRD,
-                *p_ned, self._quat(), *vb, rr, pr, yr, nan21, nan21, 0,
-                mavlink2.MAV_ESTIMATOR_TYPE_VIO, 100,
+                tus,
+                mavlink2.MAV_FRAME_LOCAL_NED,
+                mavlink2.MAV_FRAME_BODY_FRD,
+                *p_ned,
+                self._quat(),
+                *vb,
+                rr,
+                pr,
+                yr,
+                nan21,
+                nan21,
+                0,
+                mavlink2.MAV_ESTIMATOR_TYPE_VIO,
+                100,
             )
         if msg_id == mavlink2.MAVLINK_MSG_ID_SYS_STATUS:
             sensors = 0x3FFFFF & ~(0x200000)
@@ -807,7 +832,9 @@ class Vehicle:
             if sp is None:
                 return None
             return mavlink2.MAVLink_position_target_local_ned_message(
-                tbm, FRAME_LOCAL_NED, sp.type_mask & ~_FORCE,
+                tbm,
+                FRAME_LOCAL_NED,
+                sp.type_mask & ~_FORCE,
                 *np.nan_to_num(enu_to_ned(sp.pos_enu_m)),
                 *np.nan_to_num(enu_to_ned(sp.vel_enu_m_s)),
                 *np.nan_to_num(enu_to_ned(sp.acc_enu_m_s2)),
@@ -821,8 +848,12 @@ class Vehicle:
         if msg_id == mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
             lat, lon = self._latlon(m.pos_enu_m)
             return mavlink2.MAVLink_global_position_int_message(
-                tbm, lat, lon, round((HOME_ALT_M + m.pos_enu_m[2]) * 1000),
-                round(m.pos_enu_m[2] * 1000), *(round(x * 100) for x in v_ned),
+                tbm,
+                lat,
+                lon,
+                round((HOME_ALT_M + m.pos_enu_m[2]) * 1000),
+                round(m.pos_enu_m[2] * 1000),
+                *(round(x * 100) for x in v_ned),
                 round(math.degrees(m.yaw_rad) % 360 * 100),
             )
         if msg_id == mavlink2.MAVLINK_MSG_ID_HOME_POSITION:
@@ -843,8 +874,18 @@ class Vehicle:
             )
             version = (1 << 24) | (16 << 16) | (0 << 8) | 255  # v1.16.0 official
             return mavlink2.MAVLink_autopilot_version_message(
-                caps, version, version, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0,
-                1000 + self.sysid, [0] * 18,
+                caps,
+                version,
+                version,
+                0,
+                0,
+                [0] * 8,
+                [0] * 8,
+                [0] * 8,
+                0,
+                0,
+                1000 + self.sysid,
+                [0] * 18,
             )
         return None
 

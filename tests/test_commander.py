@@ -42,48 +42,122 @@ def test_boot_state_is_hold_disarmed() -> None:
     [
         # offboard entry without a stream: ACK accepted, nothing changes (PX4's surprise)
         (CommanderState(), Event(Ev.SET_MODE, OFF), NO_STREAM, Result.ACCEPTED, CommanderState()),
-        (CommanderState(armed=True), Event(Ev.SET_MODE, OFF), NO_STREAM, Result.ACCEPTED,
-         CommanderState(armed=True)),
-        (CommanderState(armed=True), Event(Ev.SET_MODE, OFF), STREAM, Result.ACCEPTED,
-         CommanderState(armed=True, intended=OFF, after_disarm=OFF)),
+        (
+            CommanderState(armed=True),
+            Event(Ev.SET_MODE, OFF),
+            NO_STREAM,
+            Result.ACCEPTED,
+            CommanderState(armed=True),
+        ),
+        (
+            CommanderState(armed=True),
+            Event(Ev.SET_MODE, OFF),
+            STREAM,
+            Result.ACCEPTED,
+            CommanderState(armed=True, intended=OFF, after_disarm=OFF),
+        ),
         # disarmed: any mode may be selected, even one that cannot run
-        (CommanderState(), Event(Ev.SET_MODE, POS), NO_STREAM, Result.ACCEPTED,
-         CommanderState(intended=POS, after_disarm=POS)),
+        (
+            CommanderState(),
+            Event(Ev.SET_MODE, POS),
+            NO_STREAM,
+            Result.ACCEPTED,
+            CommanderState(intended=POS, after_disarm=POS),
+        ),
         # armed: POSCTL needs RC → refused, unchanged
-        (CommanderState(armed=True), Event(Ev.SET_MODE, POS), STREAM,
-         Result.TEMPORARILY_REJECTED, CommanderState(armed=True)),
+        (
+            CommanderState(armed=True),
+            Event(Ev.SET_MODE, POS),
+            STREAM,
+            Result.TEMPORARILY_REJECTED,
+            CommanderState(armed=True),
+        ),
         # LAND prevents arming: it is not remembered for after the disarm
-        (CommanderState(armed=True, intended=OFF, after_disarm=OFF),
-         Event(Ev.SET_MODE, NavState.AUTO_LAND), STREAM, Result.ACCEPTED,
-         CommanderState(armed=True, intended=NavState.AUTO_LAND, after_disarm=OFF)),
+        (
+            CommanderState(armed=True, intended=OFF, after_disarm=OFF),
+            Event(Ev.SET_MODE, NavState.AUTO_LAND),
+            STREAM,
+            Result.ACCEPTED,
+            CommanderState(armed=True, intended=NavState.AUTO_LAND, after_disarm=OFF),
+        ),
         (CommanderState(), Event(Ev.SET_MODE, None), STREAM, Result.ACCEPTED, CommanderState()),
         # arming
         (CommanderState(), Event(Ev.ARM), NO_STREAM, Result.ACCEPTED, CommanderState(armed=True)),
-        (CommanderState(armed=True), Event(Ev.ARM), NO_STREAM, Result.ACCEPTED,
-         CommanderState(armed=True)),
-        (CommanderState(intended=OFF, after_disarm=OFF), Event(Ev.ARM), NO_STREAM,
-         Result.TEMPORARILY_REJECTED, CommanderState(intended=OFF, after_disarm=OFF)),
-        (CommanderState(intended=OFF, after_disarm=OFF), Event(Ev.ARM), STREAM,
-         Result.ACCEPTED, CommanderState(armed=True, intended=OFF, after_disarm=OFF)),
-        (CommanderState(intended=POS), Event(Ev.ARM), STREAM, Result.TEMPORARILY_REJECTED,
-         CommanderState(intended=POS)),
-        (CommanderState(intended=NavState.AUTO_LAND), Event(Ev.ARM), STREAM,
-         Result.TEMPORARILY_REJECTED, CommanderState(intended=NavState.AUTO_LAND)),
+        (
+            CommanderState(armed=True),
+            Event(Ev.ARM),
+            NO_STREAM,
+            Result.ACCEPTED,
+            CommanderState(armed=True),
+        ),
+        (
+            CommanderState(intended=OFF, after_disarm=OFF),
+            Event(Ev.ARM),
+            NO_STREAM,
+            Result.TEMPORARILY_REJECTED,
+            CommanderState(intended=OFF, after_disarm=OFF),
+        ),
+        (
+            CommanderState(intended=OFF, after_disarm=OFF),
+            Event(Ev.ARM),
+            STREAM,
+            Result.ACCEPTED,
+            CommanderState(armed=True, intended=OFF, after_disarm=OFF),
+        ),
+        (
+            CommanderState(intended=POS),
+            Event(Ev.ARM),
+            STREAM,
+            Result.TEMPORARILY_REJECTED,
+            CommanderState(intended=POS),
+        ),
+        (
+            CommanderState(intended=NavState.AUTO_LAND),
+            Event(Ev.ARM),
+            STREAM,
+            Result.TEMPORARILY_REJECTED,
+            CommanderState(intended=NavState.AUTO_LAND),
+        ),
         # disarming
-        (CommanderState(armed=True, intended=NavState.AUTO_LAND, after_disarm=OFF),
-         Event(Ev.DISARM), STREAM, Result.ACCEPTED,
-         CommanderState(armed=False, intended=OFF, after_disarm=OFF)),
-        (CommanderState(armed=True), Event(Ev.DISARM), Facts(landed=False),
-         Result.TEMPORARILY_REJECTED, CommanderState(armed=True)),
-        (CommanderState(armed=True), Event(Ev.FORCE_DISARM), Facts(landed=False),
-         Result.ACCEPTED, CommanderState()),
+        (
+            CommanderState(armed=True, intended=NavState.AUTO_LAND, after_disarm=OFF),
+            Event(Ev.DISARM),
+            STREAM,
+            Result.ACCEPTED,
+            CommanderState(armed=False, intended=OFF, after_disarm=OFF),
+        ),
+        (
+            CommanderState(armed=True),
+            Event(Ev.DISARM),
+            Facts(landed=False),
+            Result.TEMPORARILY_REJECTED,
+            CommanderState(armed=True),
+        ),
+        (
+            CommanderState(armed=True),
+            Event(Ev.FORCE_DISARM),
+            Facts(landed=False),
+            Result.ACCEPTED,
+            CommanderState(),
+        ),
         (CommanderState(), Event(Ev.DISARM), NO_STREAM, Result.ACCEPTED, CommanderState()),
         # takeoff completion → Hold
-        (CommanderState(armed=True, intended=NavState.AUTO_TAKEOFF,
-                        after_disarm=NavState.AUTO_TAKEOFF),
-         Event(Ev.TAKEOFF_DONE), STREAM, Result.ACCEPTED, CommanderState(armed=True)),
-        (CommanderState(armed=True), Event(Ev.TAKEOFF_DONE), STREAM,
-         Result.TEMPORARILY_REJECTED, CommanderState(armed=True)),
+        (
+            CommanderState(
+                armed=True, intended=NavState.AUTO_TAKEOFF, after_disarm=NavState.AUTO_TAKEOFF
+            ),
+            Event(Ev.TAKEOFF_DONE),
+            STREAM,
+            Result.ACCEPTED,
+            CommanderState(armed=True),
+        ),
+        (
+            CommanderState(armed=True),
+            Event(Ev.TAKEOFF_DONE),
+            STREAM,
+            Result.TEMPORARILY_REJECTED,
+            CommanderState(armed=True),
+        ),
     ],
 )
 def test_transition_table(
@@ -102,9 +176,15 @@ def test_refused_transition_leaves_state_unchanged() -> None:
 
 @pytest.mark.parametrize(
     ("obl", "mode"),
-    [(0, NavState.AUTO_LAND), (1, NavState.AUTO_LAND), (2, NavState.AUTO_LAND),
-     (3, NavState.AUTO_RTL), (4, NavState.AUTO_LAND), (5, NavState.AUTO_LOITER),
-     (6, NavState.TERMINATION)],
+    [
+        (0, NavState.AUTO_LAND),
+        (1, NavState.AUTO_LAND),
+        (2, NavState.AUTO_LAND),
+        (3, NavState.AUTO_RTL),
+        (4, NavState.AUTO_LAND),
+        (5, NavState.AUTO_LOITER),
+        (6, NavState.TERMINATION),
+    ],
 )
 def test_offboard_loss_action_mapping(obl: int, mode: NavState) -> None:
     assert offboard_loss_mode(obl) == mode

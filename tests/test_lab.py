@@ -199,3 +199,30 @@ def test_paper_printed_pd_sign_diverges(paper_runs: dict[str, LabResult]) -> Non
     assert r.diverged and r.summary.diverged
     assert r.t_s[-1] < 100.0  # stopped early
     assert float(np.nanmax(r.e_m)) > 1.0
+
+
+@pytest.mark.parametrize("kind", ["sta", "pd"])
+def test_quadrotor_dynamics_still_converge(kind: str) -> None:
+    """The lab with the shim's quadrotor model (lag, drag, tilt limits; PX4-like velocity loop for
+    the leaders): the formation still converges, less tightly than with ideal dynamics."""
+    ideal = simulate(small(), kind).summary
+    quad = simulate(
+        small(
+            dynamics={"kind": "quadrotor", "tau_s": 0.12, "drag_per_s": 0.15},
+            rates={"physics_hz": 250.0, "control_hz": 50.0, "sensing_hz": 50.0},
+        ),
+        kind,
+    ).summary
+    assert not quad.diverged
+    assert quad.t_converge_s is not None and quad.t_converge_s < 12.0
+    assert quad.table_ii["median"] < 0.01
+    assert quad.min_separation_m > 0.5
+    # lag and drag are disturbances the ideal model does not have: the result differs
+    assert quad.table_ii["median"] != pytest.approx(ideal.table_ii["median"], rel=1e-3)
+
+
+def test_unknown_quadrotor_parameter_is_named() -> None:
+    from companion.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="tau_ms"):
+        simulate(small(dynamics={"kind": "quadrotor", "tau_ms": 120}), "sta")

@@ -27,8 +27,13 @@ def acc_ref(a: list[float]) -> Reference:
     return Reference(NAN3, NAN3, np.array(a, dtype=float))
 
 
-def run(m: QuadrotorModel, ref: Reference, t_s: float, dt_s: float = 0.001,
-        dist: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> None:
+def run(
+    m: QuadrotorModel,
+    ref: Reference,
+    t_s: float,
+    dt_s: float = 0.001,
+    dist: tuple[float, float, float] = (0.0, 0.0, 0.0),
+) -> None:
     for _ in range(round(t_s / dt_s)):
         m.step(ref, np.array(dist), dt_s, Limits())
 
@@ -91,8 +96,13 @@ def test_hover_bias_drifts_under_accel_control_and_is_trimmed_by_velocity_loop()
 
 def test_position_loop_converges_with_constant_disturbance() -> None:
     m = QuadrotorModel(np.array([0.0, 0.0, 5.0]), QuadrotorParams())
-    run(m, Reference(np.array([2.0, -1.0, 6.0]), NAN3, NAN3), 25.0, dt_s=0.002,
-        dist=(0.3, -0.2, 0.1))
+    run(
+        m,
+        Reference(np.array([2.0, -1.0, 6.0]), NAN3, NAN3),
+        25.0,
+        dt_s=0.002,
+        dist=(0.3, -0.2, 0.1),
+    )
     assert m.pos_enu_m == pytest.approx([2.0, -1.0, 6.0], abs=0.02)
 
 
@@ -110,8 +120,13 @@ def test_params_validated() -> None:
 
 
 def test_quadrotor_vehicle_takeoff_hold_and_offboard_accel() -> None:
-    v = Vehicle(0, [0.0, 0.0, 5.0], airborne=False, dynamics="quadrotor",
-                quad_params=QuadrotorParams(hover_bias_m_s2=-0.2))
+    v = Vehicle(
+        0,
+        [0.0, 0.0, 5.0],
+        airborne=False,
+        dynamics="quadrotor",
+        quad_params=QuadrotorParams(hover_bias_m_s2=-0.2),
+    )
     d = Driver(v, dt_s=0.004)
     assert d.cmd(400, 1) == 0 and d.cmd(22) == 0
     d.run_until(lambda: v.snapshot().custom_mode == px4_modes.HOLD, 15.0)

@@ -99,8 +99,9 @@ def test_position_setpoint_p_loop_closed_form() -> None:
 
 def test_position_velocity_acceleration_setpoint() -> None:
     v = hovering()
-    sp = setpoint(Link(), 3072, pos_ned=(2.0, 1.0, -10.0), vel_ned=(0.0, 0.0, 0.0),
-                  acc_ned=(1.0, 1.0, 0.0))
+    sp = setpoint(
+        Link(), 3072, pos_ned=(2.0, 1.0, -10.0), vel_ned=(0.0, 0.0, 0.0), acc_ned=(1.0, 1.0, 0.0)
+    )
     d = offboard(v, sp)
     d.run(5.0)
     assert v.snapshot().pos_enu_m == pytest.approx([1.0, 2.0, 10.0], abs=1e-6)
@@ -247,16 +248,24 @@ def test_param_list_read_set() -> None:
     link = Link()
     replies = v.handle(link.wire(mavlink2.MAVLink_param_request_list_message(1, 1)), 0.0)
     names = [link.roundtrip_out(r).param_id for r in replies]
-    for n in ("COM_OF_LOSS_T", "COM_OBL_RC_ACT", "MIS_TAKEOFF_ALT", "MPC_ACC_HOR",
-              "MPC_ACC_UP_MAX", "MPC_ACC_DOWN_MAX", "MAV_SYS_ID"):
+    for n in (
+        "COM_OF_LOSS_T",
+        "COM_OBL_RC_ACT",
+        "MIS_TAKEOFF_ALT",
+        "MPC_ACC_HOR",
+        "MPC_ACC_UP_MAX",
+        "MPC_ACC_DOWN_MAX",
+        "MAV_SYS_ID",
+    ):
         assert n in names
     assert names == sorted(names)
     assert {r.param_count for r in replies} == {len(names)}
     assert [r.param_index for r in replies] == list(range(len(names)))
 
     def read(name: str) -> object:
-        (r,) = v.handle(link.wire(mavlink2.MAVLink_param_request_read_message(
-            1, 1, name.encode(), -1)), 0.0)
+        (r,) = v.handle(
+            link.wire(mavlink2.MAVLink_param_request_read_message(1, 1, name.encode(), -1)), 0.0
+        )
         return link.roundtrip_out(r)
 
     r = read("COM_OF_LOSS_T")
@@ -274,12 +283,20 @@ def test_param_list_read_set() -> None:
     idx = names.index("MIS_TAKEOFF_ALT")
     (r,) = v.handle(link.wire(mavlink2.MAVLink_param_request_read_message(1, 1, b"", idx)), 0.0)
     assert r.param_id in ("MIS_TAKEOFF_ALT", b"MIS_TAKEOFF_ALT")
-    assert v.handle(link.wire(mavlink2.MAVLink_param_request_read_message(
-        1, 1, b"NOPE", -1)), 0.0) == []
+    assert (
+        v.handle(link.wire(mavlink2.MAVLink_param_request_read_message(1, 1, b"NOPE", -1)), 0.0)
+        == []
+    )
 
     def set_(name: str, value: float, ptype: int) -> object:
-        (r,) = v.handle(link.wire(mavlink2.MAVLink_param_set_message(
-            1, 1, name.encode(), encode_param_value(value, ptype), ptype)), 0.0)
+        (r,) = v.handle(
+            link.wire(
+                mavlink2.MAVLink_param_set_message(
+                    1, 1, name.encode(), encode_param_value(value, ptype), ptype
+                )
+            ),
+            0.0,
+        )
         return link.roundtrip_out(r)
 
     r = set_("COM_OF_LOSS_T", 2.5, MAV_PARAM_TYPE_REAL32)
@@ -324,9 +341,18 @@ def count_streams(v: Vehicle, duration_s: float, dt_s: float = 0.001) -> Counter
 def test_default_stream_rates() -> None:
     v = hovering()
     c = count_streams(v, 2.0)
-    expect = {"HEARTBEAT": 1, "ATTITUDE": 100, "ATTITUDE_QUATERNION": 50, "HIGHRES_IMU": 50,
-              "LOCAL_POSITION_NED": 30, "ODOMETRY": 30, "SYS_STATUS": 5,
-              "EXTENDED_SYS_STATE": 5, "SYSTEM_TIME": 1, "TIMESYNC": 10}
+    expect = {
+        "HEARTBEAT": 1,
+        "ATTITUDE": 100,
+        "ATTITUDE_QUATERNION": 50,
+        "HIGHRES_IMU": 50,
+        "LOCAL_POSITION_NED": 30,
+        "ODOMETRY": 30,
+        "SYS_STATUS": 5,
+        "EXTENDED_SYS_STATE": 5,
+        "SYSTEM_TIME": 1,
+        "TIMESYNC": 10,
+    }
     for name, hz in expect.items():
         assert c[name] == pytest.approx(2 * hz, abs=1), name
     assert c["POSITION_TARGET_LOCAL_NED"] == 0  # only in offboard
@@ -352,8 +378,9 @@ def test_attitude_from_accel_setpoint() -> None:
     d = offboard(v, setpoint(Link(), 3135, acc_ned=(1.0, 0.0, 0.0)))
     d.run(0.1)
     att = v.build(mavlink2.MAVLINK_MSG_ID_ATTITUDE, d.t_s)
-    assert math.degrees(att.pitch) == pytest.approx(-math.degrees(math.atan(1 / 9.80665)),
-                                                    abs=0.01)  # ~5.8° nose down
+    assert math.degrees(att.pitch) == pytest.approx(
+        -math.degrees(math.atan(1 / 9.80665)), abs=0.01
+    )  # ~5.8° nose down
     assert att.roll == pytest.approx(0.0, abs=1e-9)
     pt = Link().roundtrip_out(v.build(mavlink2.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED, d.t_s))
     assert pt.type_mask == 3135 and pt.afx == pytest.approx(1.0)

@@ -16,11 +16,7 @@ import time
 from pathlib import Path
 
 from companion.errors import ConfigError, FormationError
-
-PAPER_TABLE_II = {
-    "sta": {"min": 0.0014, "median": 0.0036, "max": 0.0070},
-    "pd": {"min": 0.0040, "median": 0.0081, "max": 0.0316},
-}
+from companion.metrics import PAPER_TABLE_II
 
 EPILOG = """\
 examples:

@@ -7,13 +7,15 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from companion.controllers import Controller, PDController, make_controller
+from companion.errors import ConfigError
 from companion.estimators import estimator_factory
 from companion.follower import BearingFollower
 from companion.metrics import Summary, e_m_series, summarize
@@ -22,6 +24,8 @@ from companion.trajectories import velocities
 from sitl_shim.bearing_noise import perturb
 from sitl_shim.disturbances import Disturbance, disturbances_for
 from sitl_shim.dynamics import double_integrator_step
+from sitl_shim.quadrotor import Limits as QuadLimits
+from sitl_shim.quadrotor import QuadrotorModel, QuadrotorParams, Reference
 
 FloatArray = NDArray[np.float64]
 DIVERGED_M = 1.0e3  # any agent this far from the start: stop, the run diverged
@@ -113,6 +117,16 @@ def simulate(
     report_every = max(1, n_steps // 20)
     lat_steps = int(math.ceil(latency_s * rates.physics_hz - 1e-9)) if latency_s > 0 else 0
 
+    quads = None
+    dyn_kind = str(sc.dynamics.get("kind", "ideal"))
+    if dyn_kind == "quadrotor":
+        quad_params = quadrotor_params(sc.dynamics)
+        quads = [QuadrotorModel(p[r], quad_params) for r in range(sc.n)]
+    f_index = {r: k for k, r in enumerate(rows_f)}
+    l_index = {r: k for k, r in enumerate(rows_l)}
+    dist_by_row = dict(dists)
+    quad_limits = QuadLimits()
+
     step = 0
     while True:
         t = step * dt
@@ -159,6 +173,29 @@ def simulate(
         if pending and lat_steps:
             nxt = min(nxt, max(step + 1, int(round(pending[0][0] * rates.physics_hz)) + lat_steps))
         n_sub = nxt - step
+        if quads is not None:  # the shim's quadrotor model, every agent, every physics step
+            for s_ in range(n_sub):
+                ts = (step + s_) * dt
+                for r, model in enumerate(quads):
+                    fk = f_index.get(r)
+                    if fk is None:
+                        traj = leader_traj[l_index[r]]
+                        assert traj is not None
+                        ref = Reference(vel_m_s=traj.velocity(ts + 0.5 * dt))
+                        d_r = np.zeros(3)
+                    else:
+                        ref = Reference(acc_m_s2=u_hold[fk].copy())
+                        d_r = (
+                            dist_by_row[r].accel(ts, model.pos_enu_m)
+                            if r in dist_by_row
+                            else np.zeros(3)
+                        )
+                    model.step(ref, d_r, dt, quad_limits)
+            for r, model in enumerate(quads):
+                p[r] = model.pos_enu_m
+                v[r] = model.vel_enu_m_s
+            step = nxt
+            continue
         # leaders: velocity-commanded, midpoint rule at the physics step
         t_mid = (np.arange(step, nxt, dtype=np.float64) + 0.5) * dt
         for r, traj in zip(rows_l, leader_traj, strict=True):
@@ -189,6 +226,24 @@ def simulate(
         else np.full(n_log, np.nan)
     )
     return LabResult(sc, kind, t_log, pos_log, u_log, em, saturated, stale_steps, diverged)
+
+
+def quadrotor_params(dynamics: Mapping[str, Any]) -> QuadrotorParams:
+    """The shim's quadrotor parameters from a scenario's ``dynamics`` section (flat keys, or
+    under ``quadrotor:``)."""
+    d = {k: v for k, v in dynamics.items() if k not in ("kind", "quadrotor")}
+    nested = dynamics.get("quadrotor")
+    if isinstance(nested, Mapping):
+        d.update(nested)
+    try:
+        return QuadrotorParams(**d)
+    except TypeError:
+        known = ", ".join(sorted(QuadrotorParams.__dataclass_fields__))
+        raise ConfigError(
+            "dynamics", f"unknown quadrotor parameter in {d!r} (known: {known})"
+        ) from None
+    except ValueError as exc:
+        raise ConfigError("dynamics", str(exc)) from None
 
 
 def paper_sign_pd(sc: Scenario) -> Callable[[], Controller]:

@@ -1,0 +1,79 @@
+"""Benchmark: `make demo` — `fleet run configs/paper10.yaml --controller both` — wall time,
+per-flight wall time and sim/wall ratio, and how close the stack's e_m is to `fleet lab`.
+
+Writes benchmarks/results/demo.json. Goals (issue 4): under 10 minutes on the 2-core reference
+machine; median e_m within 5 % of the lab for both controllers (ideal shim, lockstep).
+Run: .venv/bin/python benchmarks/bench_demo.py [--scenario configs/paper10.yaml] [--out-dir DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--scenario", default="configs/paper10.yaml")
+    ap.add_argument("--controller", default="both", choices=["sta", "pd", "both"])
+    ap.add_argument("--out-dir", default=str(ROOT / "out" / "bench_demo"))
+    ap.add_argument("--json", default=str(ROOT / "benchmarks" / "results" / "demo.json"))
+    args = ap.parse_args()
+    fleet = "import sys; from companion.fleet.cli import main; sys.exit(main())"
+    cmd = [
+        sys.executable,
+        "-c",
+        fleet,
+        "run",
+        args.scenario,
+        "--controller",
+        args.controller,
+        "--out",
+        args.out_dir,
+    ]
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, cwd=ROOT, check=False, timeout=1800)
+    wall = time.perf_counter() - t0
+    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+    out = Path(args.out_dir)
+    result: dict[str, object] = {
+        "scenario": args.scenario,
+        "controller": args.controller,
+        "exit_code": proc.returncode,
+        "wall_s": round(wall, 2),
+        "cpu_s_all_processes": round(ru.ru_utime + ru.ru_stime, 2),
+        "max_rss_mb_largest_process": round(ru.ru_maxrss / 1024, 1),
+        "machine": {"cpus": os.cpu_count(), "python": platform.python_version()},
+    }
+    summary_p = out / "summary.json"
+    if summary_p.exists():
+        s = json.loads(summary_p.read_text())
+        for k in ("sta", "pd"):
+            if k not in s:
+                continue
+            run = json.loads((out / k / "run.json").read_text())
+            result[k] = {
+                "flight_wall_s": run["wall_s"],
+                "sim_per_wall": round(float(run["duration_s"]) / float(run["wall_s"]), 3),
+                "lockstep_timeouts": run["lockstep_timeouts"],
+                "stack_table_ii": s[k]["table_ii"],
+                "lab_table_ii": s.get("lab", {}).get(k, {}).get("table_ii"),
+                "median_rel_diff": s.get("median_rel_diff", {}).get(k),
+            }
+    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
+    print(json.dumps(result, indent=2))
+    return proc.returncode
+
+
+if __name__ == "__main__":
+    sys.exit(main())

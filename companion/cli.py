@@ -1,0 +1,173 @@
+"""``companion``: the per-vehicle process (bearings over MQTT → setpoints over MAVLink)."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import logging
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from urllib.parse import urlsplit
+
+from companion.app import BrokerAddress, companion_config, run_companion
+from companion.errors import ConfigError
+from companion.scenario import load_scenario
+from companion.transport import LinkError, parse_link_url
+
+DESCRIPTION = """\
+Fly one vehicle of a bearing-only formation: read its bearing frames from MQTT, run the
+follower's STA or PD law (or, for a leader, its reference velocity) and send setpoints to the
+autopilot over MAVLink 2 as an onboard computer (sysid = the vehicle's, compid 191).
+
+The session, step by step (mode and arming always read back from the autopilot's HEARTBEAT):
+  wait_autopilot → preflight (heartbeat, bearings from every neighbour, autopilot ready)
+  → streaming (hold setpoints: zero acceleration / zero velocity) → switching (OFFBOARD
+  requested, armed if needed; with --takeoff: arm and take off first) → ready
+  → formation on the fleet's `start` command (its t0_s is the formation's t = 0)
+  → hold / landing on command.
+Safety: stale bearings → zero acceleration, then Hold, OFFBOARD resumed when fresh; autopilot
+heartbeat lost → stop commanding; a mode change by a pilot or a failsafe is respected (phase
+`external`, re-entry only on a new `start`); SIGTERM/SIGINT → Hold (or Land) confirmed, then exit.
+
+MQTT topics (swarm/<fleet>/...): <id>/bearings in; <id>/status (retained, last will
+"offline"), <id>/telemetry (~5 Hz) and <id>/cmd/ack out; cmd and <id>/cmd in.
+"""
+
+EPILOG = """\
+examples:
+  companion --id 3 --scenario configs/paper10.yaml            # PX4 SITL instance 2 (udp 14542)
+  companion --id 1 --scenario configs/paper10.yaml --drive periodic
+  companion --id 3 --scenario configs/paper10.yaml --mavlink serial:///dev/ttyACM0:921600 \\
+      --broker mqtt://192.168.1.10:1883 --takeoff --exit-action land
+  companion --id 3 --scenario s.yaml --set companion.bearing_timeout_s=1.0 --record out/3.npz
+
+  # start the formation (t0_s on the sim/autopilot clock), then land vehicle 3:
+  mosquitto_pub -t swarm/paper10/cmd -m '{"v":1,"cmd_id":"c1","cmd":"start","t0_s":12.0}'
+  mosquitto_pub -t swarm/paper10/3/cmd -m '{"v":1,"cmd_id":"c2","cmd":"land"}'
+  mosquitto_sub -v -t 'swarm/paper10/3/#'
+
+timings (--set companion.KEY=VALUE): heartbeat_timeout_s 3, retry_s 1, max_attempts 5,
+stream_setpoints_min 10, bearing_timeout_s 1, hold_after_s 0.5, fresh_for_s 0.5,
+exit_timeout_s 5, takeoff_timeout_s 60, keepalive_s 0.25, telemetry_hz 5, stale_after_s 0.5,
+record_every_s 10.
+exit status: 0 after a confirmed handover (or nothing to hand over), 1 if not confirmed,
+2 on a usage or configuration error.
+"""
+
+
+def _broker(url: str) -> BrokerAddress:
+    u = urlsplit(url if "://" in url else f"mqtt://{url}")
+    if u.scheme not in ("mqtt", "tcp"):
+        raise ConfigError("--broker", f"expected mqtt://HOST:PORT, got {url!r}")
+    try:
+        port = u.port or 1883
+    except ValueError:
+        raise ConfigError("--broker", f"bad port in {url!r}") from None
+    return BrokerAddress(u.hostname or "127.0.0.1", port)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="companion",
+        description=DESCRIPTION,
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument(
+        "--id",
+        type=int,
+        required=True,
+        dest="agent_id",
+        help="the scenario agent id this process flies (MAVLink sysid = id)",
+    )
+    p.add_argument("--scenario", type=Path, required=True, help="scenario YAML (ENU metres)")
+    p.add_argument(
+        "--mavlink",
+        metavar="URL",
+        help="udpin://HOST:PORT | udpout://HOST:PORT | serial:///dev/X:BAUD "
+        "(default udpin://127.0.0.1:<14540+id-1>, PX4 SITL's onboard link)",
+    )
+    p.add_argument(
+        "--broker",
+        metavar="URL",
+        default="mqtt://127.0.0.1:1883",
+        help="MQTT broker (default %(default)s)",
+    )
+    p.add_argument(
+        "--drive",
+        choices=("event", "periodic"),
+        default="event",
+        help="event: one setpoint per bearing frame, stamped with its time "
+        "(default; what the shim's lockstep waits for); periodic: "
+        "rates.control_hz on the autopilot clock",
+    )
+    p.add_argument(
+        "--controller", choices=("sta", "pd"), help="formation controller (default: the scenario's)"
+    )
+    p.add_argument(
+        "--record",
+        type=Path,
+        metavar="PATH",
+        help="flight record NPZ (rewritten atomically every 10 s and on exit)",
+    )
+    p.add_argument(
+        "--takeoff",
+        action="store_true",
+        help="arm and take off (NAV_TAKEOFF) before switching to OFFBOARD",
+    )
+    p.add_argument(
+        "--exit-action",
+        choices=("hold", "land"),
+        default="hold",
+        help="mode requested and confirmed on SIGTERM/SIGINT (default %(default)s)",
+    )
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a scenario field (repeatable), e.g. --set fleet=f2 or "
+        "--set companion.hold_after_s=1.0",
+    )
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.INFO,
+        format=f"%(asctime)s companion[{args.agent_id}] %(levelname)s %(message)s",
+        stream=sys.stderr,
+    )
+    try:
+        sc = load_scenario(args.scenario, args.set)
+        cfg = companion_config(
+            sc,
+            args.agent_id,
+            drive=args.drive,
+            controller=args.controller,
+            takeoff=args.takeoff,
+            exit_action=args.exit_action,
+        )
+        url = args.mavlink or f"udpin://127.0.0.1:{14540 + args.agent_id - 1}"
+        try:
+            parse_link_url(url)
+        except ValueError as exc:
+            raise ConfigError("--mavlink", str(exc)) from None
+        broker = _broker(args.broker)
+    except ConfigError as exc:
+        print(f"companion: error: {exc}", file=sys.stderr)
+        return 2
+    try:
+        return asyncio.run(run_companion(sc, cfg, url, broker, args.record))
+    except LinkError as exc:
+        print(f"companion: error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,188 @@
+"""The companion's flight record (docs/interfaces.md): one row per accepted bearing frame,
+columnar, saved as NPZ atomically (temporary file + ``os.replace``), so a reader never sees a
+half-written file and a crash leaves the previous complete save.
+
+Columns: ``t_s (T,)`` frame times [s, sim clock], ``e (T,3)``, ``eps (T,3)``,
+``accel_cmd_enu (T,3)`` [m/s²] (NaN when not an acceleration setpoint), ``vel_cmd_enu (T,3)``
+[m/s] (NaN when not a velocity setpoint), ``saturated (T,)``, ``healthy (T,)``, ``phase (T,)``
+int (names in meta), ``neighbours (k,)``, ``bearings (T,k,3)`` (NaN when missing), and beyond
+the contract: ``rates (T,k,3)`` estimated bearing rates [1/s], ``nu (T,3)`` the STA integral
+state (NaN for PD/leaders), ``latency_ms (T,)`` frame-in → setpoint-out inside the process
+(NaN when no setpoint was sent for the frame). ``meta_json``: id, role, controller, t0_s,
+rejected counts by reason, phase names, and whatever the caller adds.
+
+Only validated frames become rows, and every value is coerced to a finite float or NaN: a bad
+message cannot corrupt the file.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import tempfile
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+
+_CHUNK = 1024
+
+
+_NAN3 = np.full(3, np.nan)
+
+
+def _vec3(v: Sequence[float] | FloatArray | None) -> FloatArray:
+    """A length-3 float vector, or NaN×3 for None or a wrong shape (never raises)."""
+    if v is None:
+        return _NAN3
+    try:
+        a = np.asarray(v, dtype=float)
+    except (TypeError, ValueError):
+        return _NAN3
+    return a if a.shape == (3,) else _NAN3
+
+
+class FlightRecord:
+    def __init__(self, agent_id: int, neighbours: Sequence[int], meta: Mapping[str, Any]) -> None:
+        self.agent_id = agent_id
+        self.neighbours = tuple(int(j) for j in neighbours)
+        self._col = {j: k for k, j in enumerate(self.neighbours)}
+        self.meta: dict[str, Any] = {"id": agent_id, **dict(meta)}
+        k = len(self.neighbours)
+        self._n = 0
+        self._cap = 0
+        self._arr: dict[str, np.ndarray] = {}
+        self._shapes: dict[str, tuple[tuple[int, ...], Any, Any]] = {
+            "t_s": ((), np.float64, np.nan),
+            "e": ((3,), np.float64, np.nan),
+            "eps": ((3,), np.float64, np.nan),
+            "accel_cmd_enu": ((3,), np.float64, np.nan),
+            "vel_cmd_enu": ((3,), np.float64, np.nan),
+            "saturated": ((), np.bool_, False),
+            "healthy": ((), np.bool_, False),
+            "phase": ((), np.int16, -1),
+            "bearings": ((k, 3), np.float64, np.nan),
+            "rates": ((k, 3), np.float64, np.nan),
+            "nu": ((3,), np.float64, np.nan),
+            "latency_ms": ((), np.float64, np.nan),
+        }
+        self._grow()
+
+    def __len__(self) -> int:
+        return self._n
+
+    def _grow(self) -> None:
+        cap = max(_CHUNK, self._cap * 2)
+        for name, (shape, dtype, fill) in self._shapes.items():
+            a = np.full((cap, *shape), fill, dtype=dtype)
+            if self._cap:
+                a[: self._n] = self._arr[name][: self._n]
+            self._arr[name] = a
+        self._cap = cap
+
+    def append(
+        self,
+        t_s: float,
+        phase: int,
+        *,
+        e: Sequence[float] | FloatArray | None = None,
+        eps: Sequence[float] | FloatArray | None = None,
+        accel_cmd_enu: Sequence[float] | FloatArray | None = None,
+        vel_cmd_enu: Sequence[float] | FloatArray | None = None,
+        saturated: bool = False,
+        healthy: bool = False,
+        bearings: Mapping[int, Sequence[float] | FloatArray] | None = None,
+        rates: Mapping[int, Sequence[float] | FloatArray] | None = None,
+        nu: Sequence[float] | FloatArray | None = None,
+        latency_ms: float | None = None,
+    ) -> None:
+        """Add one row (a frame). Unknown neighbours and malformed vectors become NaN."""
+        if self._n == self._cap:
+            self._grow()
+        i = self._n
+        a = self._arr
+        a["t_s"][i] = float(t_s)
+        a["phase"][i] = int(phase)
+        a["e"][i] = _vec3(e)
+        a["eps"][i] = _vec3(eps)
+        a["accel_cmd_enu"][i] = _vec3(accel_cmd_enu)
+        a["vel_cmd_enu"][i] = _vec3(vel_cmd_enu)
+        a["saturated"][i] = bool(saturated)
+        a["healthy"][i] = bool(healthy)
+        a["nu"][i] = _vec3(nu)
+        a["latency_ms"][i] = np.nan if latency_ms is None else float(latency_ms)
+        for name, src in (("bearings", bearings), ("rates", rates)):
+            for j, g in (src or {}).items():
+                k = self._col.get(int(j))
+                if k is not None:
+                    a[name][i, k] = _vec3(g)
+        self._n += 1
+
+    def update_last(
+        self,
+        *,
+        accel_cmd_enu: Sequence[float] | FloatArray | None = None,
+        vel_cmd_enu: Sequence[float] | FloatArray | None = None,
+        latency_ms: float | None = None,
+    ) -> None:
+        """Fill the command columns of the last row (the setpoint sent for that frame)."""
+        if not self._n:
+            return
+        i = self._n - 1
+        if accel_cmd_enu is not None:
+            self._arr["accel_cmd_enu"][i] = _vec3(accel_cmd_enu)
+        if vel_cmd_enu is not None:
+            self._arr["vel_cmd_enu"][i] = _vec3(vel_cmd_enu)
+        if latency_ms is not None:
+            self._arr["latency_ms"][i] = float(latency_ms)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """A copy of the columns (the NPZ content, without meta)."""
+        out = {name: a[: self._n].copy() for name, a in self._arr.items()}
+        out["neighbours"] = np.array(self.neighbours, dtype=np.int64)
+        return out
+
+    def snapshot(self) -> dict[str, np.ndarray]:
+        out = self.arrays()
+        out["meta_json"] = np.array(json.dumps(self.meta, default=_jsonable))
+        return out
+
+    def save(self, path: str | Path) -> None:
+        """Write the record atomically."""
+        write_npz_atomic(path, self.snapshot())
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    return str(x)
+
+
+def write_npz_atomic(path: str | Path, arrays: Mapping[str, np.ndarray]) -> None:
+    """``np.savez`` to a temporary file in the same directory, then ``os.replace``."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=p.name + ".", suffix=".tmp", dir=p.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, **arrays)  # type: ignore[arg-type]
+        os.replace(tmp, p)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+
+
+def load_record(path: str | Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """(columns, meta) of a saved flight record."""
+    with np.load(path, allow_pickle=False) as z:
+        cols = {k: z[k] for k in z.files if k != "meta_json"}
+        meta = json.loads(str(z["meta_json"])) if "meta_json" in z.files else {}
+    return cols, meta

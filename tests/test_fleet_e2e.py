@@ -1,0 +1,137 @@
+"""`fleet run` end to end: the real broker (embedded), sitl-shim and companions over real
+sockets, then the report. Small scenario (integration), the paper's (slow)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+FLEET = [sys.executable, "-c", "import sys; from companion.fleet.cli import main; sys.exit(main())"]
+
+
+def _procs_mentioning(text: str) -> list[int]:
+    """Live processes whose command line mentions ``text`` (our run directory)."""
+    out = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit() or int(d.name) == os.getpid():
+            continue
+        try:
+            cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+            state = (d / "stat").read_text().split(")")[-1].split()[0]
+        except OSError:
+            continue
+        if text in cmd and state != "Z":
+            out.append(int(d.name))
+    return out
+
+
+def _fleet(args: list[str], timeout_s: float) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [*FLEET, *args], cwd=ROOT, capture_output=True, text=True, timeout=timeout_s, check=False
+    )
+
+
+@pytest.mark.integration
+def test_small5_both_controllers_through_the_stack(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    t0 = time.monotonic()
+    r = _fleet(
+        [
+            "run",
+            "configs/small5.yaml",
+            "--controller",
+            "both",
+            "--duration",
+            "10",
+            "--set",
+            "metric_window_s=[5,10]",
+            "--out",
+            str(out),
+        ],
+        timeout_s=240,
+    )
+    wall = time.monotonic() - t0
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert _procs_mentioning(str(out)) == []
+    assert (out / "report.md").exists() and str(out / "report.md") in r.stdout
+    s = json.loads((out / "summary.json").read_text())
+    for k in ("sta", "pd"):
+        run = json.loads((out / k / "run.json").read_text())
+        assert run["ok"] and run["t0_s"] > 0, run
+        assert s[k]["table_ii"]["median"] < 0.01, s[k]
+        assert not s[k]["diverged"]
+        assert s["stack"][k]["flown_s"] == pytest.approx(10.0, abs=0.05)
+        assert s["stack"][k]["frame_dt_s"] == pytest.approx(0.02, abs=1e-3)
+        assert abs(s["median_rel_diff"][k]) < 0.25, s["median_rel_diff"]
+        for vid in (1, 2, 3, 4, 5):
+            assert (out / k / f"companion-{vid}.npz").exists()
+    print(f"small5 both: {wall:.1f} s wall; median rel diff {s['median_rel_diff']}")
+
+
+@pytest.mark.integration
+def test_ctrl_c_holds_stops_everything_and_reports(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    p = subprocess.Popen(
+        [
+            *FLEET,
+            "run",
+            "configs/small5.yaml",
+            "--controller",
+            "sta",
+            "--out",
+            str(out),
+            "--no-lab",
+        ],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        deadline = time.monotonic() + 90
+        started = False
+        assert p.stderr is not None
+        while time.monotonic() < deadline and not started:
+            line = p.stderr.readline()
+            started = "start, t0" in line
+            if not line and p.poll() is not None:
+                break
+        assert started, "the flight never started"
+        time.sleep(0.5)  # let it fly a moment (bounded; the condition was observed above)
+        p.send_signal(signal.SIGINT)
+        _, err = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait(timeout=10)
+    assert p.returncode == 130, err[-2000:]
+    assert "interrupted" in err
+    assert _procs_mentioning(str(out)) == []
+    run = json.loads((out / "sta" / "run.json").read_text())
+    assert not run["ok"] and run["reason"] == "interrupted"
+    assert (out / "report.md").exists()
+
+
+@pytest.mark.slow
+@pytest.mark.integration
+def test_paper10_both_within_5_percent_of_lab(tmp_path: Path) -> None:
+    out = tmp_path / "demo"
+    t0 = time.monotonic()
+    r = _fleet(
+        ["run", "configs/paper10.yaml", "--controller", "both", "--out", str(out)], timeout_s=900
+    )
+    wall = time.monotonic() - t0
+    assert r.returncode == 0, r.stderr[-3000:]
+    s = json.loads((out / "summary.json").read_text())
+    for k in ("sta", "pd"):
+        assert abs(s["median_rel_diff"][k]) < 0.05, (k, s[k]["table_ii"], s["lab"][k]["table_ii"])
+    assert wall < 600, wall
+    assert _procs_mentioning(str(out)) == []

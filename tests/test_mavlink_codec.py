@@ -1,0 +1,178 @@
+"""The sans-I/O MAVLink codec: frames, ids, our own seq, ENU→NED, and fuzzing."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from pymavlink.dialects.v20 import common as mav2
+
+from companion.mavlink_codec import (
+    MODE_OFFBOARD,
+    TYPE_MASK_ACCEL,
+    TYPE_MASK_VELOCITY,
+    MavlinkCodec,
+    enu_to_ned,
+    mode_name,
+    ned_to_enu,
+    px4_mode,
+)
+
+
+def autopilot(sysid: int = 3) -> mav2.MAVLink:
+    return mav2.MAVLink(None, srcSystem=sysid, srcComponent=1)
+
+
+def decode_all(data: bytes) -> list:
+    rx = mav2.MAVLink(None)
+    rx.robust_parsing = True
+    return rx.parse_buffer(data) or []
+
+
+def test_accel_setpoint_is_ned_typemask_3135_with_our_ids() -> None:
+    c = MavlinkCodec(sysid=3, target_system=3)
+    (m,) = decode_all(c.accel_setpoint(16240, [1.0, 2.0, 3.0]))
+    assert m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"
+    assert (m.get_srcSystem(), m.get_srcComponent()) == (3, 191)
+    assert (m.target_system, m.target_component, m.coordinate_frame) == (3, 1, 1)
+    assert m.type_mask == TYPE_MASK_ACCEL and m.time_boot_ms == 16240
+    assert (m.afx, m.afy, m.afz) == (2.0, 1.0, -3.0)  # north = y_enu, east = x_enu, down = -z
+    assert m.get_header().mlen > 0 and m._header.srcComponent == 191
+
+
+def test_velocity_setpoint_typemask_3527() -> None:
+    c = MavlinkCodec(sysid=1, target_system=1)
+    (m,) = decode_all(c.velocity_setpoint(5, [0.03, 0.075, 0.048]))
+    assert m.type_mask == TYPE_MASK_VELOCITY
+    np.testing.assert_allclose([m.vx, m.vy, m.vz], [0.075, 0.03, -0.048], rtol=1e-6)
+
+
+def test_messages_are_mavlink2_and_the_seq_is_ours() -> None:
+    c = MavlinkCodec(sysid=2, target_system=2)
+    frames = [c.heartbeat(), c.set_mode(6, 0), c.arm(True), c.timesync(0, 123)]
+    assert all(f[0] == 0xFD for f in frames)  # MAVLink 2 magic
+    assert [f[4] for f in frames] == [0, 1, 2, 3]
+    assert c.seq == 4
+    hb, mode, arm, ts = (decode_all(f)[0] for f in frames)
+    assert (hb.type, hb.autopilot) == (18, 8)
+    assert (mode.command, mode.param1, mode.param2, mode.param3) == (176, 1.0, 6.0, 0.0)
+    assert (arm.command, arm.param1, arm.param2) == (400, 1.0, 0.0)
+    assert (ts.tc1, ts.ts1) == (0, 123)
+    for _ in range(300):
+        c.heartbeat()
+    assert 0 <= c.seq < 256
+
+
+def test_hold_mode_request_is_1_4_3() -> None:
+    c = MavlinkCodec(sysid=2, target_system=2)
+    (m,) = decode_all(c.set_mode(4, 3))
+    assert (m.param1, m.param2, m.param3) == (1.0, 4.0, 3.0)
+    (land,) = decode_all(c.land())
+    assert land.command == 21 and math.isnan(land.param7)
+
+
+def test_frames_and_mode_helpers() -> None:
+    assert enu_to_ned([1, 2, 3]) == (2.0, 1.0, -3.0)
+    assert ned_to_enu(enu_to_ned([1, 2, 3])) == (1.0, 2.0, 3.0)
+    assert px4_mode(6) == MODE_OFFBOARD == 0x00060000
+    assert px4_mode(4, 3) == 0x03040000
+    assert mode_name(0x03040000) == "AUTO.LOITER" and mode_name(None) == "NONE"
+    assert mode_name(0x12345678).startswith("UNKNOWN")
+
+
+def test_receive_filters_other_systems_and_counts_bad_data() -> None:
+    c = MavlinkCodec(sysid=3, target_system=3)
+    ap, other = autopilot(3), autopilot(5)
+    hb = ap.heartbeat_encode(2, 12, 129, MODE_OFFBOARD, 4).pack(ap)
+    hb5 = other.heartbeat_encode(2, 12, 129, MODE_OFFBOARD, 4).pack(other)
+    corrupt = bytearray(hb)
+    corrupt[-1] ^= 0xFF  # CRC
+    msgs = c.receive(b"\x00garbage" + hb5 + bytes(corrupt) + hb)
+    assert [m.get_type() for m in msgs] == ["HEARTBEAT"]
+    assert msgs[0].custom_mode == MODE_OFFBOARD
+    assert c.stats.foreign == 1 and c.stats.bad_data >= 2
+
+
+def test_stream_split_anywhere_decodes_the_same() -> None:
+    c = MavlinkCodec(sysid=3, target_system=3, datagram=False)
+    ap = autopilot(3)
+    data = b"".join(ap.attitude_encode(k, 0.1, 0.2, 0.3, 0, 0, 0).pack(ap) for k in range(5))
+    got = []
+    for i in range(len(data)):
+        got += c.receive(data[i : i + 1])
+    assert [m.time_boot_ms for m in got] == [0, 1, 2, 3, 4]
+
+
+def test_unknown_message_ids_are_tolerated_and_counted() -> None:
+    c = MavlinkCodec(sysid=3, target_system=3)
+    ap = autopilot(3)
+    hb = bytearray(ap.heartbeat_encode(2, 12, 0, 0, 3).pack(ap))
+    # rewrite the message id (bytes 7..9) of a copy to an id outside the dialect
+    unknown = bytearray(hb)
+    unknown[7:10] = (60000).to_bytes(3, "little")
+    msgs = c.receive(bytes(unknown) + bytes(hb))
+    assert [m.get_type() for m in msgs] == ["HEARTBEAT"]
+    assert c.stats.unknown + c.stats.bad_data == 1
+
+
+def test_stream_mode_resyncs_after_a_stray_magic_byte() -> None:
+    """Regression: a lone 0xFD used to swallow the next 255 bytes of good frames."""
+    c = MavlinkCodec(sysid=3, target_system=3, datagram=False)
+    ap = autopilot(3)
+    hbs = [ap.heartbeat_encode(2, 12, 0, k, 3).pack(ap) for k in range(20)]
+    got = c.receive(b"\xfd")
+    for h in hbs:
+        got += c.receive(h)
+    modes = [m.custom_mode for m in got]
+    assert modes == list(range(len(hbs) - len(modes), len(hbs)))  # in order, none invented
+    assert len(modes) >= 18  # only the frames inside the fake frame's claimed length are late
+
+
+def test_datagram_mode_drops_a_truncated_frame_with_its_datagram() -> None:
+    c = MavlinkCodec(sysid=3, target_system=3)
+    ap = autopilot(3)
+    hb = ap.heartbeat_encode(2, 12, 0, 7, 3).pack(ap)
+    assert c.receive(hb + hb[:10]) != []
+    assert [m.custom_mode for m in c.receive(hb)] == [7]
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=600))
+def test_fuzz_random_bytes_never_raise(data: bytes) -> None:
+    c = MavlinkCodec(sysid=3, target_system=3)
+    out = c.receive(data)
+    assert isinstance(out, list)
+    # and the codec still decodes a good frame afterwards
+    ap = autopilot(3)
+    hb = ap.heartbeat_encode(2, 12, 0, 0, 3).pack(ap)
+    c2 = MavlinkCodec(sysid=3, target_system=3)
+    c2.receive(data)
+    assert [m.get_type() for m in c2.receive(hb + hb)][-1:] == ["HEARTBEAT"]
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.lists(st.binary(max_size=80), max_size=20))
+def test_fuzz_byte_by_byte_and_mixed_with_valid_frames(chunks: list[bytes]) -> None:
+    c = MavlinkCodec(sysid=3, target_system=3, datagram=False)
+    ap = autopilot(3)
+    hb = ap.heartbeat_encode(2, 12, 0, 0, 3).pack(ap)
+    for ch in chunks:
+        for b in ch + hb:
+            c.receive(bytes([b]))
+    assert c.stats.messages_in <= len(chunks) + 5
+
+
+@given(st.lists(st.floats(allow_nan=True, allow_infinity=True), min_size=3, max_size=3))
+def test_non_finite_setpoints_are_refused_with_the_field_name(v: list[float]) -> None:
+    c = MavlinkCodec(sysid=3, target_system=3)
+    if all(math.isfinite(x) and abs(x) < 1e30 for x in v):
+        assert decode_all(c.accel_setpoint(0, v))
+    elif not all(math.isfinite(x) for x in v):
+        try:
+            c.accel_setpoint(0, v)
+        except ValueError as exc:
+            assert "accel_enu_m_s2" in str(exc)
+        else:
+            raise AssertionError("non-finite accepted")
