@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import shutil
 import subprocess
 from collections.abc import Iterator
@@ -26,6 +27,8 @@ def mosquitto(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, i
     """(host, port) of a Mosquitto broker listening on 127.0.0.1, anonymous access."""
     binary = _mosquitto_binary()
     if binary is None:
+        if os.environ.get("CI"):  # CI must exercise the broker, never skip it
+            pytest.fail("mosquitto is not installed: .ci/run installs it with `make mosquitto`")
         pytest.skip("mosquitto is not installed (make mosquitto)")
     port = free_tcp_port()
     d = tmp_path_factory.mktemp("mosquitto")

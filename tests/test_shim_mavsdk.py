@@ -5,6 +5,7 @@ disarms."""
 from __future__ import annotations
 
 import asyncio
+import os
 import time
 from collections.abc import Awaitable, Callable
 from typing import Any
@@ -16,7 +17,10 @@ from tests.shim_support import free_udp_base_port, running_shim, small_world
 
 pytestmark = pytest.mark.integration
 
-mavsdk = pytest.importorskip("mavsdk.asyncio")
+if os.environ.get("CI"):  # a dev dependency: CI must run this test, never skip it
+    import mavsdk.asyncio as mavsdk
+else:
+    mavsdk = pytest.importorskip("mavsdk.asyncio")
 
 
 async def _until(
