@@ -50,6 +50,7 @@ class VehicleLike(Protocol):
     def telemetry_due(self, now_s: float) -> list[Any]: ...
     def snapshot(self) -> Any: ...
     def build(self, msg_id: int, now_s: float) -> Any: ...
+    def gate_state(self) -> tuple[bool, int | None]: ...
 
 
 VehicleFactory = Callable[[WorldConfig, AgentSpec], VehicleLike]
@@ -324,9 +325,6 @@ class Shim:
         return handle
 
     # -- the loop ----------------------------------------------------------------------------
-    def _gated(self, snaps: Mapping[int, Any]) -> list[int]:
-        return [i for i, s in snaps.items() if s.in_offboard and s.armed]
-
     def _snapshots(self) -> dict[int, Any]:
         return {i: v.snapshot() for i, v in self.vehicles.items()}
 
@@ -346,11 +344,12 @@ class Shim:
             if o.record_path is not None and wall - last_write >= o.record_every_s:
                 last_write = wall
                 self._write_record_soon()
-            snaps = self._snapshots()
+            gates = {i: v.gate_state() for i, v in self.vehicles.items()}
+            gated = [i for i, (g, _) in gates.items() if g]
             if self.clock.gate is not None:
-                last_sp = {i: s.last_setpoint_time_boot_ms for i, s in snaps.items()}
+                last_sp = {i: ms for i, (_, ms) in gates.items()}
                 frame_ms = self.clock.gate.frame_ms
-                missing = missing_answers(last_sp, self._gated(snaps), frame_ms)
+                missing = missing_answers(last_sp, gated, frame_ms)
                 verdict = self.clock.poll(wall, missing)
                 if not verdict.open:
                     self._wake.clear()
@@ -370,7 +369,7 @@ class Shim:
                 self._tick_events()
                 break
             overruns = self.clock.overruns
-            target = self.clock.target_tick(wall, bool(self._gated(snaps)))
+            target = self.clock.target_tick(wall, bool(gated))
             if self.clock.overruns > overruns and wall - self._last_overrun_log >= 10.0:
                 self._last_overrun_log = wall
                 log.warning(
@@ -418,11 +417,13 @@ class Shim:
             self._next_status_tick = tick + self._status_period_ticks
             snaps = snaps or self._snapshots()
             self.mqtt.publish(f"swarm/{self.world.fleet}/shim/status", self._status(snaps))
-        if published_ms is not None and self.clock.lockstep:
-            snaps = snaps or self._snapshots()
-            if self._gated(snaps):
-                self.clock.hold(published_ms, time.monotonic())
-                return True
+        if (
+            published_ms is not None
+            and self.clock.lockstep
+            and any(v.gate_state()[0] for v in self.vehicles.values())
+        ):
+            self.clock.hold(published_ms, time.monotonic())
+            return True
         return False
 
     def _wall_heartbeats(self) -> None:

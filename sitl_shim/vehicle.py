@@ -653,6 +653,15 @@ class Vehicle:
     def custom_mode(self) -> int:
         return px4_modes.custom_mode_of(self.nav)
 
+    def gate_state(self) -> tuple[bool, int | None]:
+        """What the lockstep gate needs, without building a snapshot: (armed and in OFFBOARD,
+        time_boot_ms of the active setpoint)."""
+        sp = self.setpoint
+        return (
+            self.nav == NavState.OFFBOARD and self.cmdr.armed,
+            None if sp is None else sp.time_boot_ms,
+        )
+
     def snapshot(self) -> VehicleState:
         m = self.model
         sp = self.setpoint
