@@ -36,7 +36,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from companion.controllers import make_controller
+from companion.controllers import clamp_velocity, make_controller
 from companion.errors import ConfigError, PayloadError
 from companion.estimators import estimator_factory
 from companion.follower import BearingFollower, FollowerStep
@@ -381,9 +381,7 @@ class CompanionCore:
         traj = self.agent.trajectory
         if active and traj is not None:
             assert s.t0_s is not None
-            v = np.asarray(traj.velocity(t_s - s.t0_s), dtype=float)
-            if not np.all(np.isfinite(v)):
-                v = ZERO3
+            v, _ = clamp_velocity(traj.velocity(t_s - s.t0_s), self.sc.controller.limits)
             return _Setpoint("velocity", v, boot_ms), None
         return _Setpoint("velocity", ZERO3, boot_ms), None
 

@@ -59,6 +59,18 @@ def clamp_accel(u: FloatArray, limits: Limits) -> tuple[FloatArray, bool]:
     return out, active
 
 
+def clamp_velocity(v: FloatArray, limits: Limits) -> tuple[FloatArray, bool]:
+    """Clamp a leader's velocity setpoint [m/s; ENU] to the norm ``vel_max_m_s``. Non-finite
+    input gives zero (and counts as clamped)."""
+    v = np.asarray(v, dtype=float)
+    if v.shape != (3,) or not np.isfinite(v).all():
+        return np.zeros(3), True
+    n = float(np.linalg.norm(v))
+    if n > limits.vel_max_m_s:
+        return v * (limits.vel_max_m_s / n), True
+    return v.copy(), False
+
+
 class Controller(Protocol):
     """Contract of a formation controller: ``update(t_s, e, eps)`` → ControlOutput."""
 

@@ -64,6 +64,7 @@ class Limits:
 
     accel_max_m_s2: float = 6.0
     tilt_max_deg: float = 35.0
+    vel_max_m_s: float = 5.0  # leaders' reference velocity setpoints, norm [m/s]
 
 
 @dataclass(frozen=True)
@@ -451,6 +452,7 @@ def parse_scenario(raw: Mapping[str, Any], check_formation: bool = True) -> Scen
             "controller.limits.accel_max_m_s2", lim_m.get("accel_max_m_s2", 6.0)
         ),
         tilt_max_deg=_positive("controller.limits.tilt_max_deg", lim_m.get("tilt_max_deg", 35.0)),
+        vel_max_m_s=_positive("controller.limits.vel_max_m_s", lim_m.get("vel_max_m_s", 5.0)),
     )
     if limits.tilt_max_deg >= 90:
         raise ConfigError(

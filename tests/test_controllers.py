@@ -182,3 +182,19 @@ def test_make_controller_kinds() -> None:
     assert isinstance(make_controller(cfg, "pd"), PDController)
     with pytest.raises(ValueError, match="'lqr'"):
         make_controller(cfg, "lqr")
+
+
+def test_leader_velocity_setpoints_are_clamped_in_norm() -> None:
+    from companion.controllers import clamp_velocity
+    from companion.scenario import Limits
+
+    lim = Limits(vel_max_m_s=2.0)
+    v, clamped = clamp_velocity(np.array([3.0, 4.0, 0.0]), lim)
+    assert clamped
+    np.testing.assert_allclose(v, [1.2, 1.6, 0.0])
+    v, clamped = clamp_velocity(np.array([0.1, 0.0, 0.048]), lim)
+    assert not clamped
+    np.testing.assert_allclose(v, [0.1, 0.0, 0.048])
+    v, clamped = clamp_velocity(np.array([np.nan, 0.0, 0.0]), lim)
+    assert clamped
+    np.testing.assert_array_equal(v, np.zeros(3))

@@ -201,6 +201,10 @@ def simulate(
         for r, traj in zip(rows_l, leader_traj, strict=True):
             assert traj is not None
             vr = velocities(traj, t_mid)
+            n_vr = np.linalg.norm(vr, axis=1, keepdims=True)
+            vmax = sc.controller.limits.vel_max_m_s
+            if float(n_vr.max()) > vmax:  # the companion clamps leaders' setpoints likewise
+                vr = vr * np.minimum(1.0, vmax / np.maximum(n_vr, 1e-12))
             p[r] += vr.sum(axis=0) * dt
             v[r] = vr[-1]
         pf, vf = p[fl], v[fl]
