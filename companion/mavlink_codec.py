@@ -206,51 +206,35 @@ class MavlinkCodec:
         self, time_boot_ms: int, accel_enu_m_s2: Sequence[float] | FloatArray
     ) -> bytes:
         """SET_POSITION_TARGET_LOCAL_NED, acceleration only (type_mask 3135), LOCAL_NED."""
-        a = _finite3("accel_enu_m_s2", accel_enu_m_s2)
-        n, e, d = enu_to_ned(a)
-        return self._pack(
-            self._out.set_position_target_local_ned_encode(
-                _boot_ms(time_boot_ms),
-                self.target_system,
-                self.target_component,
-                MAV_FRAME_LOCAL_NED,
-                TYPE_MASK_ACCEL,
-                0,
-                0,
-                0,
-                0,
-                0,
-                0,
-                n,
-                e,
-                d,
-                0,
-                0,
-            )
-        )
+        a_ned = enu_to_ned(_finite3("accel_enu_m_s2", accel_enu_m_s2))
+        return self._local_ned_setpoint(time_boot_ms, TYPE_MASK_ACCEL, acc_ned=a_ned)
 
     def velocity_setpoint(
         self, time_boot_ms: int, vel_enu_m_s: Sequence[float] | FloatArray
     ) -> bytes:
         """SET_POSITION_TARGET_LOCAL_NED, velocity only (type_mask 3527), LOCAL_NED."""
-        v = _finite3("vel_enu_m_s", vel_enu_m_s)
-        n, e, d = enu_to_ned(v)
+        v_ned = enu_to_ned(_finite3("vel_enu_m_s", vel_enu_m_s))
+        return self._local_ned_setpoint(time_boot_ms, TYPE_MASK_VELOCITY, vel_ned=v_ned)
+
+    def _local_ned_setpoint(
+        self,
+        time_boot_ms: int,
+        type_mask: int,
+        vel_ned: Sequence[float] = (0.0, 0.0, 0.0),
+        acc_ned: Sequence[float] = (0.0, 0.0, 0.0),
+    ) -> bytes:
         return self._pack(
             self._out.set_position_target_local_ned_encode(
                 _boot_ms(time_boot_ms),
                 self.target_system,
                 self.target_component,
                 MAV_FRAME_LOCAL_NED,
-                TYPE_MASK_VELOCITY,
+                type_mask,
                 0,
                 0,
                 0,
-                n,
-                e,
-                d,
-                0,
-                0,
-                0,
+                *vel_ned,
+                *acc_ned,
                 0,
                 0,
             )
