@@ -38,6 +38,7 @@ from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from sitl_shim.server import REMOTE_TO_LOCAL_OFFSET, Shim, ShimOptions  # noqa: E402
 from sitl_shim.world_config import WorldConfig, load_world, parse_world  # noqa: E402
+from tests.shim_support import free_udp_base_port  # noqa: E402
 
 PAPER = ROOT / "configs" / "paper10.yaml"
 RESULTS = ROOT / "benchmarks" / "results" / "shim.json"
@@ -77,29 +78,12 @@ def world_of(n: int, dynamics: str = "ideal") -> WorldConfig:
     )
 
 
-def free_base(n: int) -> int:
-    for base in range(30000, 60000, 97):
-        socks = []
-        try:
-            for p in [*range(base, base + n), *range(base + 40, base + 40 + n)]:
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", p))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free UDP ports")
-
-
 # -- (1) real-time capacity -------------------------------------------------------------------
 
 
 async def realtime_factor(n: int, sim_s: float, dynamics: str) -> float:
     world = world_of(n, dynamics)
-    opts = ShimOptions(mqtt=False, base_port=free_base(n), speed=1e6, duration_s=sim_s)
+    opts = ShimOptions(mqtt=False, base_port=free_udp_base_port(n), speed=1e6, duration_s=sim_s)
     shim = Shim(world, opts)
     t0 = time.perf_counter()
     summary = await shim.run()
@@ -201,7 +185,7 @@ async def _lockstep_measure(
 
 async def lockstep_rate_hook(n: int, measure_s: float) -> dict[str, float]:
     world = world_of(n)
-    base = free_base(n)
+    base = free_udp_base_port(n)
     shim = Shim(world, ShimOptions(mqtt=False, base_port=base, lockstep=True, speed=1.0))
     stop = asyncio.Event()
     task = asyncio.create_task(shim.run(stop))
@@ -234,7 +218,7 @@ async def lockstep_rate_mosquitto(n: int, measure_s: float, binary: str) -> dict
                 break
             time.sleep(0.05)
         world = world_of(n)
-        base = free_base(n)
+        base = free_udp_base_port(n)
         shim = Shim(world, ShimOptions(broker_port=port, base_port=base, lockstep=True))
         stop = asyncio.Event()
         task = asyncio.create_task(shim.run(stop))
