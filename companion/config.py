@@ -9,13 +9,14 @@ concern the companion into the companion's own value objects: the controller's `
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from companion.controllers import AxisGains, Controller, Gains, Limits, make_controller
 from companion.estimators import EstimatorFactory, estimator_factory
-from companion.follower import BearingFollower
+from companion.follower import BearingFollower, FollowerGroup
 from companion.session import SessionConfig
 from formation.errors import ConfigError
 from formation.scenario import Scenario
@@ -80,6 +81,21 @@ def desired_distances_of(sc: Scenario, agent_id: int) -> dict[int, float]:
         j: float(np.linalg.norm(np.array(sc.agent(j).desired, dtype=float) - p_i))
         for j in sc.neighbours(agent_id)
     }
+
+
+def follower_group_for(
+    sc: Scenario, agent_ids: Sequence[int], controller: Controller, stale_after_s: float = 0.5
+) -> FollowerGroup:
+    """Followers ``agent_ids`` as one batch (``fleet lab``), each as ``follower_for`` builds it;
+    ``controller`` has ``len(agent_ids)`` agents."""
+    return FollowerGroup(
+        agent_ids,
+        [sc.desired_bearings_of(a) for a in agent_ids],
+        controller,
+        estimator_for(sc),
+        stale_after_s=stale_after_s,
+        distances_m=[desired_distances_of(sc, a) for a in agent_ids],
+    )
 
 
 def follower_for(

@@ -9,6 +9,9 @@ in closed loop) and return the acceleration command ``u`` [m/s²; ENU] that the 
 
 Time is the sensor timestamp passed in, never a clock read. The integral state ν advances by the
 time between successive updates, so irregular or dropped frames are handled exactly.
+
+Each law is written once, on a batch of agents (rows ``(n, 3)``): the companion runs a batch of
+one (``update``), ``fleet lab`` all its followers in one call (``update_batch``).
 """
 
 from __future__ import annotations
@@ -76,6 +79,30 @@ class ControlOutput:
     nu: FloatArray | None = None
 
 
+@dataclass(frozen=True)
+class BatchOutput:
+    """One controller step of a batch of ``n`` agents (rows): ``accel_m_s2`` ``(n, 3)`` is what
+    is sent, ``raw_m_s2`` before the clamp, ``saturated`` ``(n,)``. A row that was not
+    ``active`` (or whose input was bad) has a zero command; ``ok`` says which rows ran the law
+    (STA: ``s`` is NaN and ``nu`` unchanged on the others)."""
+
+    t_s: float
+    accel_m_s2: FloatArray
+    raw_m_s2: FloatArray
+    saturated: NDArray[np.bool_]
+    ok: NDArray[np.bool_]
+    s: FloatArray | None = None
+    nu: FloatArray | None = None
+
+    def row(self, k: int) -> ControlOutput:
+        """Agent ``k``'s step as a ``ControlOutput`` (``s`` None where the law did not run)."""
+        s = self.s[k] if self.s is not None and bool(self.ok[k]) else None
+        nu = self.nu[k] if self.nu is not None else None
+        return ControlOutput(
+            self.t_s, self.accel_m_s2[k], self.raw_m_s2[k], bool(self.saturated[k]), s=s, nu=nu
+        )
+
+
 def clamp_accel(u: FloatArray, limits: Limits) -> tuple[FloatArray, bool]:
     """Clamp a commanded acceleration [m/s²; ENU]: horizontal part to ``g·tan(tilt_max)``, then
     the norm to ``accel_max``. Returns the clamped vector and whether a clamp was active.
@@ -83,39 +110,28 @@ def clamp_accel(u: FloatArray, limits: Limits) -> tuple[FloatArray, bool]:
     u = np.asarray(u, dtype=float)
     if u.shape != (3,):
         return np.zeros(3), True
-    x, y, z = u.tolist()
-    if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
-        return np.zeros(3), True
-    out, active = _clamp3(x, y, z, limits)
-    return np.array(out), active
+    out, active = clamp_accel_batch(u[None, :], limits)
+    return out[0], bool(active[0])
 
 
-def _clamp3(
-    x: float, y: float, z: float, limits: Limits
-) -> tuple[tuple[float, float, float], bool]:
-    """``clamp_accel`` on finite components (the controllers' hot path, in float arithmetic).
-
-    The results are bit for bit those of the array code this replaces: the norm is numpy's
-    (``np.linalg.norm`` is a BLAS dot, which may fuse multiply-adds), computed whenever the
-    comparison with the limit could depend on it."""
-    active = False
+def clamp_accel_batch(u: FloatArray, limits: Limits) -> tuple[FloatArray, NDArray[np.bool_]]:
+    """``clamp_accel`` on the rows of ``u`` ``(n, 3)``: the clamped rows (a new array) and which
+    rows a clamp changed (a non-finite row is zero and counts as clamped)."""
+    u = np.array(u, dtype=float)  # a copy: scaled in place below
+    finite = _all_rows(u)
+    if not finite.all():
+        u[~finite] = 0.0
     h_max = limits.horizontal_max_m_s2
-    h = math.hypot(x, y)
-    if h > h_max:
-        f = h_max / h
-        x, y = x * f, y * f
-        active = True
+    h = np.hypot(u[:, 0], u[:, 1])
+    tilt = h > h_max
+    if tilt.any():
+        u[tilt, :2] *= (h_max / h[tilt])[:, None]
     a_max = limits.accel_max_m_s2
-    sq = x * x + y * y + z * z
-    # the BLAS dot differs from this sum by a few ulps at most: far from the limit, the
-    # comparison (the only use of the norm there) cannot differ
-    if sq > a_max * a_max * (1.0 - 1e-9):
-        nrm = math.sqrt(float(np.dot((x, y, z), (x, y, z))))
-        if nrm > a_max:
-            f = a_max / nrm
-            x, y, z = x * f, y * f, z * f
-            active = True
-    return (x, y, z), active
+    nrm = np.sqrt(np.einsum("ij,ij->i", u, u))
+    big = nrm > a_max
+    if big.any():
+        u[big] *= (a_max / nrm[big])[:, None]
+    return u, tilt | big | ~finite
 
 
 def clamp_velocity(v: FloatArray, limits: Limits) -> tuple[FloatArray, bool]:
@@ -131,108 +147,173 @@ def clamp_velocity(v: FloatArray, limits: Limits) -> tuple[FloatArray, bool]:
 
 
 class Controller(Protocol):
-    """Contract of a formation controller: ``update(t_s, e, eps)`` → ControlOutput."""
+    """Contract of a formation controller of ``n_agents`` agents (one law, any batch size):
+    ``update(t_s, e, eps)`` → ControlOutput for a single agent; ``update_batch(t_s, e, eps,
+    active)`` on rows ``(n_agents, 3)``; ``with_agents(n)`` a fresh controller of the same law,
+    gains and limits for ``n`` agents."""
 
     kind: str
+    n_agents: int
 
     def update(self, t_s: float, e: FloatArray, eps: FloatArray) -> ControlOutput: ...
+
+    def update_batch(
+        self,
+        t_s: float,
+        e: FloatArray,
+        eps: FloatArray,
+        active: NDArray[np.bool_] | None = None,
+    ) -> BatchOutput: ...
+
+    def with_agents(self, n: int) -> Controller: ...
 
     def reset(self) -> None: ...
 
 
-def _sign(x: float) -> float:
-    """``np.sign`` of a finite float (0.0 for both zeros)."""
-    return 1.0 if x > 0.0 else (-1.0 if x < 0.0 else 0.0)
+def _all_rows(x: FloatArray) -> NDArray[np.bool_]:
+    """Which rows of ``x`` ``(n, 3)`` are finite."""
+    return np.asarray(np.isfinite(x).all(axis=1), dtype=bool)
 
 
-def _finite3(v: FloatArray) -> tuple[float, float, float] | None:
-    """The components of a length-3 vector as floats, None if it is not one or not finite."""
-    a = np.asarray(v, dtype=float)
-    if a.shape != (3,):
-        return None
-    x, y, z = a.tolist()
-    if math.isfinite(x) and math.isfinite(y) and math.isfinite(z):
-        return x, y, z
-    return None
+def _rows(e: FloatArray, eps: FloatArray, n: int) -> tuple[FloatArray, FloatArray]:
+    """``e``, ``eps`` as float arrays of shape ``(n, 3)`` (ValueError otherwise)."""
+    e = np.asarray(e, dtype=float)
+    eps = np.asarray(eps, dtype=float)
+    if e.shape != (n, 3) or eps.shape != (n, 3):
+        raise ValueError(f"e and eps must have shape ({n}, 3), got {e.shape} and {eps.shape}")
+    return e, eps
+
+
+def _single(e: FloatArray, eps: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """One agent's ``e``, ``eps`` as rows ``(1, 3)``; shapes that do not broadcast to
+    ``(3,)`` raise as numpy does, other non-(3,) shapes give a NaN row (a bad input)."""
+    e = np.asarray(e, dtype=float)
+    eps = np.asarray(eps, dtype=float)
+    if e.shape != (3,) or eps.shape != (3,):
+        np.broadcast_shapes(e.shape, eps.shape, (3,))  # raises on shape errors
+        return np.full((1, 3), np.nan), np.full((1, 3), np.nan)
+    return e[None, :], eps[None, :]
 
 
 class STAController:
-    """The paper's bearing-only Super-Twisting controller (eq. 14), per axis.
-
-    Written in float arithmetic per axis (one call per follower and frame is the hot path of
-    the companion and of ``fleet lab``); each axis computes exactly what the array expression
-    in the module docstring does."""
+    """The paper's bearing-only Super-Twisting controller (eq. 14), per axis, on a batch of
+    ``n_agents`` agents (rows; the companion runs a batch of one, ``fleet lab`` all its
+    followers in one call). Each agent has its own integral state ν and time of its last
+    update; a row that is not active, or whose input is not finite, leaves both unchanged and
+    gets a zero command."""
 
     kind = "sta"
 
-    def __init__(self, gains: Gains, limits: Limits) -> None:
+    def __init__(self, gains: Gains, limits: Limits, n_agents: int = 1) -> None:
+        self.gains = gains
         self.k0, self.k1, self.k2 = gains.per_axis()
-        self._k = [tuple(float(k[c]) for k in (self.k0, self.k1, self.k2)) for c in range(3)]
         self.limits = limits
+        self.n_agents = int(n_agents)
         self.reset()
 
+    def with_agents(self, n: int) -> STAController:
+        return STAController(self.gains, self.limits, n)
+
     def reset(self) -> None:
-        self._nu = [0.0, 0.0, 0.0]
-        self._t_prev: float | None = None
+        self._nu = np.zeros((self.n_agents, 3))
+        self._t_prev = np.full(self.n_agents, np.nan)  # NaN: no update yet
 
     @property
     def nu(self) -> FloatArray:
-        """The integral state ν [m/s²; ENU] (a copy)."""
-        return np.array(self._nu)
+        """The integral state ν [m/s²; ENU] (a copy): ``(3,)`` for one agent, else ``(n, 3)``."""
+        return self._nu[0].copy() if self.n_agents == 1 else self._nu.copy()
 
     def update(self, t_s: float, e: FloatArray, eps: FloatArray) -> ControlOutput:
-        ev, epv = _finite3(e), _finite3(eps)
-        s: list[float] = []
-        if ev is not None and epv is not None:
-            s = [epv[c] + self._k[c][0] * ev[c] for c in range(3)]
-        if not s or not all(map(math.isfinite, s)) or not math.isfinite(t_s):
-            np.asarray(eps, dtype=float) + self.k0 * np.asarray(e, dtype=float)  # shape errors
-            # a bad input must not poison the integral state ν: zero command, state unchanged
-            zero = np.zeros(3)
-            return ControlOutput(t_s, zero, np.full(3, np.nan), True, s=None, nu=self.nu)
-        t_prev = self._t_prev
-        dt = t_s - t_prev if t_prev is not None and t_s > t_prev else None
-        self._t_prev = t_s if t_prev is None else max(t_s, t_prev)
-        nu = self._nu
-        raw = [0.0, 0.0, 0.0]
-        for c in range(3):
-            _, k1, k2 = self._k[c]
-            sc = s[c]
-            sg = _sign(sc)
-            if dt is not None:
-                nu[c] = nu[c] - k2 * sg * dt
-            raw[c] = nu[c] - k1 * math.sqrt(abs(sc)) * sg
-        u, sat = _clamp3(raw[0], raw[1], raw[2], self.limits)
-        return ControlOutput(t_s, np.array(u), np.array(raw), sat, s=np.array(s), nu=np.array(nu))
+        if self.n_agents != 1:
+            raise ValueError(f"update is for one agent; this controller has {self.n_agents}")
+        e2, eps2 = _single(e, eps)
+        return self.update_batch(t_s, e2, eps2).row(0)
+
+    def update_batch(
+        self,
+        t_s: float,
+        e: FloatArray,
+        eps: FloatArray,
+        active: NDArray[np.bool_] | None = None,
+    ) -> BatchOutput:
+        e, eps = _rows(e, eps, self.n_agents)
+        with np.errstate(invalid="ignore", over="ignore"):  # bad rows are found, not warned
+            s = eps + self.k0 * e
+            ok = _all_rows(s)
+            if not math.isfinite(t_s):
+                ok = np.zeros(self.n_agents, dtype=bool)
+            if active is not None:
+                ok = ok & active
+            every = bool(ok.all())
+            t_prev = self._t_prev
+            # dν = −k2 sign(s) dt with dt since the agent's last update: none on its first, nor
+            # on a time that does not advance; the time kept is the latest seen
+            adv = ok & (t_prev < t_s)  # NaN (no update yet): False
+            sg = np.sign(s)
+            nu = self._nu
+            if adv.any():
+                step = nu - self.k2 * sg * (t_s - t_prev)[:, None]
+                nu = step if bool(adv.all()) else np.where(adv[:, None], step, nu)
+            raw = nu - self.k1 * np.sqrt(np.abs(s)) * sg
+        new_t = np.fmax(t_prev, t_s)  # fmax(NaN, t) = t
+        if not every:
+            raw = np.where(ok[:, None], raw, np.nan)
+            s = np.where(ok[:, None], s, np.nan)
+            new_t = np.where(ok, new_t, t_prev)
+        self._nu = nu  # never written in place: the ``nu`` handed out stays valid
+        self._t_prev = new_t
+        u, sat = clamp_accel_batch(raw, self.limits)  # bad rows: NaN raw → zero, saturated
+        if active is not None and not every:
+            sat &= active  # an inactive row is not a saturated one
+        return BatchOutput(t_s, u, raw, sat, ok, s=s, nu=nu)
 
 
 class PDController:
-    """Bearing-only PD: ``u = −(k0 e + k1 ε)``. ``paper_sign=True`` uses the paper's printed
-    ``u = +(k0 e + k1 ε)``, kept only to demonstrate that it diverges."""
+    """Bearing-only PD: ``u = −(k0 e + k1 ε)``, per axis, on a batch of ``n_agents`` agents.
+    ``paper_sign=True`` uses the paper's printed ``u = +(k0 e + k1 ε)``, kept only to
+    demonstrate that it diverges."""
 
     kind = "pd"
 
-    def __init__(self, gains: Gains, limits: Limits, paper_sign: bool = False) -> None:
+    def __init__(
+        self, gains: Gains, limits: Limits, paper_sign: bool = False, n_agents: int = 1
+    ) -> None:
+        self.gains = gains
         self.k0, self.k1, _ = gains.per_axis()
-        self._k = [(float(self.k0[c]), float(self.k1[c])) for c in range(3)]
         self.limits = limits
+        self.paper_sign = paper_sign
         self.sign = 1.0 if paper_sign else -1.0
+        self.n_agents = int(n_agents)
+
+    def with_agents(self, n: int) -> PDController:
+        return PDController(self.gains, self.limits, self.paper_sign, n)
 
     def reset(self) -> None:
         pass
 
     def update(self, t_s: float, e: FloatArray, eps: FloatArray) -> ControlOutput:
-        ev, epv = _finite3(e), _finite3(eps)
-        if ev is None or epv is None:
-            raw_a = self.sign * (
-                self.k0 * np.asarray(e, dtype=float) + self.k1 * np.asarray(eps, dtype=float)
-            )
-            u_a, sat_a = clamp_accel(raw_a, self.limits)
-            return ControlOutput(t_s, u_a, raw_a, sat_a)
-        sign = self.sign
-        raw = [sign * (k0 * ev[c] + k1 * epv[c]) for c, (k0, k1) in enumerate(self._k)]
-        u, sat = _clamp3(raw[0], raw[1], raw[2], self.limits)
-        return ControlOutput(t_s, np.array(u), np.array(raw), sat)
+        if self.n_agents != 1:
+            raise ValueError(f"update is for one agent; this controller has {self.n_agents}")
+        e2, eps2 = _single(e, eps)
+        return self.update_batch(t_s, e2, eps2).row(0)
+
+    def update_batch(
+        self,
+        t_s: float,
+        e: FloatArray,
+        eps: FloatArray,
+        active: NDArray[np.bool_] | None = None,
+    ) -> BatchOutput:
+        e, eps = _rows(e, eps, self.n_agents)
+        with np.errstate(invalid="ignore", over="ignore"):
+            raw = self.sign * (self.k0 * e + self.k1 * eps)
+        ok = _all_rows(raw)
+        if active is not None:
+            ok = ok & active
+            if not ok.all():
+                raw = np.where(active[:, None], raw, 0.0)
+        u, sat = clamp_accel_batch(raw, self.limits)  # non-finite rows: zero, saturated
+        return BatchOutput(t_s, u, raw, sat, ok)
 
 
 def make_controller(kind: str, gains: Gains, limits: Limits) -> Controller:

@@ -22,12 +22,19 @@ Known input (every estimator has it; only ``InputKalman`` uses it): ``known_inpu
 tells the estimator that the follower commands acceleration ``a`` [m/s²; ENU] from sensor time
 ``t_s`` on (held until the next one). Times must not decrease; a command at the same time
 replaces the previous one.
+
+Batches (``RateEstimators``): a follower's neighbours, or all followers' edges in ``fleet lab``,
+as one object with array state (``bearings``/``rates`` ``(n, 3)``, ``times`` ``(n,)``, NaN
+before the first sample) and ``update_many``/``known_input_many``. ``FiniteDifference`` is
+written on a batch (one estimator is a batch of one); the other kinds are batched as a list of
+single estimators (``EstimatorList``). ``estimator_batch`` builds the batch of a factory.
 """
 
 from __future__ import annotations
 
+import functools
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any, Protocol
 
 import numpy as np
@@ -55,11 +62,39 @@ class RateEstimator(Protocol):
     def reset(self) -> None: ...
 
 
+class RateEstimators(Protocol):
+    """A batch of ``n`` estimators (edges), each as ``RateEstimator`` describes one."""
+
+    n: int
+
+    @property
+    def bearings(self) -> FloatArray: ...
+
+    @property
+    def rates(self) -> FloatArray: ...
+
+    @property
+    def times(self) -> FloatArray: ...
+
+    def update_many(
+        self, t_s: float, g: FloatArray, idx: NDArray[np.intp] | None = None
+    ) -> NDArray[np.bool_]: ...
+
+    def known_input_many(self, t_s: float, accel_m_s2: FloatArray) -> None: ...
+
+    def edge(self, i: int) -> RateEstimator: ...
+
+    def reset(self) -> None: ...
+
+
 class _NoInput:
     """For estimators that do not use the follower's own acceleration."""
 
     def known_input(self, t_s: float, accel_m_s2: FloatArray) -> bool:
         return True
+
+    def known_input_many(self, t_s: float, accel_m_s2: FloatArray) -> None:
+        pass
 
 
 def _valid(t_s: float, g: FloatArray, t_prev: float | None) -> bool:
@@ -79,44 +114,169 @@ class FiniteDifference(_NoInput):
     """``ġ_k ≈ (g_k − g_{k−1}) / (t_k − t_{k−1})``; zero rate until two samples arrived.
 
     ``max_gap_s``: a gap longer than this restarts the difference (a rate across a long dropout
-    would be a stale average)."""
+    would be a stale average). A batch of ``n`` edges (``RateEstimators``); with ``n = 1`` it
+    is also one ``RateEstimator`` (``update``, ``bearing``, ``rate``, ``t_s``)."""
 
-    def __init__(self, max_gap_s: float = 0.5) -> None:
+    def __init__(self, max_gap_s: float = 0.5, n: int = 1) -> None:
         if not max_gap_s > 0 or not math.isfinite(max_gap_s):
             raise ConfigError(
                 "estimator", f"fd max_gap_s must be a finite number > 0, got {max_gap_s!r}"
             )
         self.max_gap_s = max_gap_s
+        self.n = int(n)
         self.reset()
 
     def reset(self) -> None:
-        self._g = np.zeros(3)
-        self._rate = np.zeros(3)
-        self._t: float | None = None
+        # never written in place: a row handed out (``bearing``, ``edge(i).rate``) stays valid
+        self._g = np.zeros((self.n, 3))
+        self._rate = np.zeros((self.n, 3))
+        self._t = np.full(self.n, np.nan)
 
     @property
-    def bearing(self) -> FloatArray:
+    def bearings(self) -> FloatArray:
         return self._g
 
     @property
-    def rate(self) -> FloatArray:
+    def rates(self) -> FloatArray:
         return self._rate
 
     @property
-    def t_s(self) -> float | None:
+    def times(self) -> FloatArray:
         return self._t
+
+    def edge(self, i: int) -> RateEstimator:
+        return _EdgeView(self, i)
+
+    def update_many(
+        self, t_s: float, g: FloatArray, idx: NDArray[np.intp] | None = None
+    ) -> NDArray[np.bool_]:
+        """Samples ``g`` ``(k, 3)`` of edges ``idx`` (distinct; None: all ``n`` in order), all
+        measured at ``t_s``. Returns which were accepted (finite, newer than the edge's last)."""
+        g = np.asarray(g, dtype=float)
+        t_prev = self._t if idx is None else self._t[idx]
+        if g.shape != (len(t_prev), 3):
+            raise ValueError(f"g must have shape ({len(t_prev)}, 3), got {g.shape}")
+        if idx is not None and len(np.unique(idx)) != len(idx):
+            raise ValueError("update_many: an edge appears twice")
+        ok = np.isfinite(g).all(axis=1) & ~(t_prev >= t_s)  # NaN (no sample yet): newer
+        if not math.isfinite(t_s):
+            ok[:] = False
+        gap = t_s - t_prev
+        near = gap <= self.max_gap_s  # NaN: False
+        g_prev = self._g if idx is None else self._g[idx]
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            rate = np.where(near[:, None], (g - g_prev) / gap[:, None], 0.0)
+        if idx is None and bool(ok.all()):
+            self._g, self._rate, self._t = g.copy(), rate, np.full(self.n, float(t_s))
+            return ok
+        rows = (np.arange(self.n) if idx is None else np.asarray(idx))[ok]
+        g_new, r_new, t_new = self._g.copy(), self._rate.copy(), self._t.copy()
+        g_new[rows] = g[ok]
+        r_new[rows] = rate[ok]
+        t_new[rows] = t_s
+        self._g, self._rate, self._t = g_new, r_new, t_new
+        return ok
+
+    # one estimator (a batch of one)
+    @property
+    def bearing(self) -> FloatArray:
+        return self._g[0]
+
+    @property
+    def rate(self) -> FloatArray:
+        return self._rate[0]
+
+    @property
+    def t_s(self) -> float | None:
+        t = float(self._t[0])
+        return None if math.isnan(t) else t
+
+    def update(self, t_s: float, g: FloatArray) -> bool:
+        if self.n != 1:
+            raise ValueError(f"update is for one edge; this batch has {self.n}")
+        g = np.asarray(g, dtype=float)
+        if g.shape != (3,):
+            return False
+        return bool(self.update_many(t_s, g[None, :])[0])
+
+
+class _EdgeView:
+    """Edge ``i`` of a batch as one ``RateEstimator`` (reads and updates go to the batch)."""
+
+    def __init__(self, batch: RateEstimators, i: int) -> None:
+        self._batch = batch
+        self._i = i
+
+    @property
+    def bearing(self) -> FloatArray:
+        return self._batch.bearings[self._i]
+
+    @property
+    def rate(self) -> FloatArray:
+        return self._batch.rates[self._i]
+
+    @property
+    def t_s(self) -> float | None:
+        t = float(self._batch.times[self._i])
+        return None if math.isnan(t) else t
 
     def update(self, t_s: float, g: FloatArray) -> bool:
         g = np.asarray(g, dtype=float)
-        if not _valid(t_s, g, self._t):
+        if g.shape != (3,):
             return False
-        if self._t is not None and t_s - self._t <= self.max_gap_s:
-            self._rate = (g - self._g) / (t_s - self._t)
-        else:
-            self._rate = np.zeros(3)
-        self._g = g.copy()
-        self._t = t_s
-        return True
+        idx = np.array([self._i], dtype=np.intp)
+        return bool(self._batch.update_many(t_s, g[None, :], idx)[0])
+
+    def known_input(self, t_s: float, accel_m_s2: FloatArray) -> bool:
+        if isinstance(self._batch, _NoInput):  # the batched kinds (fd) use no input
+            return True
+        raise NotImplementedError("a batch with inputs takes them for all its edges")
+
+    def reset(self) -> None:
+        raise NotImplementedError("reset the batch, not one edge")
+
+
+class EstimatorList:
+    """A batch of single estimators (the kinds not written on batches), one per edge, made by
+    ``makers`` (``reset`` makes them again)."""
+
+    def __init__(self, makers: Sequence[Callable[[], RateEstimator]]) -> None:
+        self._makers = list(makers)
+        self.n = len(self._makers)
+        self.reset()
+
+    def reset(self) -> None:
+        self.items = [make() for make in self._makers]
+
+    @property
+    def bearings(self) -> FloatArray:
+        return np.array([e.bearing for e in self.items], dtype=float).reshape(self.n, 3)
+
+    @property
+    def rates(self) -> FloatArray:
+        return np.array([e.rate for e in self.items], dtype=float).reshape(self.n, 3)
+
+    @property
+    def times(self) -> FloatArray:
+        return np.array([math.nan if e.t_s is None else e.t_s for e in self.items], dtype=float)
+
+    def edge(self, i: int) -> RateEstimator:
+        return self.items[i]
+
+    def update_many(
+        self, t_s: float, g: FloatArray, idx: NDArray[np.intp] | None = None
+    ) -> NDArray[np.bool_]:
+        rows = range(self.n) if idx is None else [int(i) for i in idx]
+        g = np.asarray(g, dtype=float)
+        if g.shape != (len(rows), 3):
+            raise ValueError(f"g must have shape ({len(rows)}, 3), got {g.shape}")
+        items = self.items
+        return np.array([items[i].update(t_s, gi) for i, gi in zip(rows, g, strict=True)], bool)
+
+    def known_input_many(self, t_s: float, accel_m_s2: FloatArray) -> None:
+        """Edge ``i``'s follower commands ``accel_m_s2[i]`` from ``t_s`` on."""
+        for est, a in zip(self.items, accel_m_s2, strict=True):
+            est.known_input(t_s, a)
 
 
 class LevantDifferentiator(_NoInput):
@@ -551,6 +711,21 @@ class EstimatorFactory(Protocol):
     def __call__(self, distance_m: float | None = None) -> RateEstimator: ...
 
 
+def estimator_batch(
+    factory: Callable[..., RateEstimator], distances_m: Sequence[float | None] | None, n: int
+) -> RateEstimators:
+    """The batch of ``n`` edges that ``factory`` builds one by one (``distances_m``: each
+    edge's prior distance, or None to call ``factory()``): the kind's own batch where it has
+    one (``estimator_factory``'s factories say so), else an ``EstimatorList``."""
+    batch = getattr(factory, "batch", None)
+    if batch is not None:
+        out: RateEstimators = batch(n)
+        return out
+    if distances_m is None:
+        return EstimatorList([factory] * n)
+    return EstimatorList([functools.partial(factory, distance_m=d) for d in distances_m])
+
+
 def estimator_factory(
     kind: str, params: Mapping[str, float | None] | None = None
 ) -> EstimatorFactory:
@@ -578,6 +753,8 @@ def estimator_factory(
             def make(distance_m: float | None = None, cls: Any = cls) -> RateEstimator:
                 return cls(**p)
 
+            if cls is FiniteDifference:  # written on batches: n edges as one object
+                make.batch = lambda n: FiniteDifference(**p, n=n)  # type: ignore[attr-defined,arg-type]
             return make
     except TypeError as exc:
         raise ConfigError("estimator", f"bad parameters for {kind!r}: {exc}") from None

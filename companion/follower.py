@@ -1,7 +1,9 @@
 """The follower's bearing-only control core: bearings in, acceleration command out (pure).
 
-One object per follower, used by the companion process, the in-process simulator (``fleet
-lab``) and the benchmarks alike. It keeps one rate estimator per neighbour, forms
+One law for a batch of followers (``FollowerGroup``): the companion process runs a group of one
+(``BearingFollower``, bearings by neighbour id), the in-process simulator (``fleet lab``) all its
+followers in one group, with every edge's bearing as one array. Each follower keeps one rate
+estimator per neighbour (the edges of one estimator batch), forms
 
     e_i = −Σ_j (g_ij − g*_ij),     ε_i = −Σ_j ġ_ij   (ġ from the estimators)
 
@@ -17,17 +19,17 @@ neighbour's prior distance (the desired one) to the estimators that use it.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
-from companion.controllers import Controller, ControlOutput
-from companion.estimators import RateEstimator
+from companion.controllers import BatchOutput, Controller, ControlOutput
+from companion.estimators import RateEstimator, RateEstimators, estimator_batch
 
 FloatArray = NDArray[np.float64]
-_ZERO3 = np.zeros(3)
+BoolArray = NDArray[np.bool_]
 
 
 @dataclass(frozen=True)
@@ -47,7 +49,117 @@ class FollowerStep:
         return self.output.accel_m_s2
 
 
+@dataclass(frozen=True)
+class GroupStep:
+    """One command of a ``FollowerGroup`` at sensor time ``t_s``: rows are followers, ``stale``
+    marks the edges without a fresh sample."""
+
+    t_s: float
+    output: BatchOutput
+    e: FloatArray
+    eps: FloatArray
+    healthy: BoolArray
+    stale: BoolArray
+
+    @property
+    def accel_m_s2(self) -> FloatArray:
+        """What is commanded ``(n, 3)``: the controller's, zero for an unhealthy follower."""
+        return self.output.accel_m_s2
+
+
+class FollowerGroup:
+    """``n`` followers as one batch. Their edges (follower by follower, neighbours in
+    ascending id) are the rows of one estimator batch; the controller has ``n`` agents.
+
+    A follower with a neighbour without a sample newer than ``stale_after_s`` is unhealthy: a
+    zero command, its controller state untouched."""
+
+    def __init__(
+        self,
+        agent_ids: Sequence[int],
+        desired: Sequence[Mapping[int, FloatArray]],
+        controller: Controller,
+        estimator_factory: Callable[..., RateEstimator],
+        stale_after_s: float = 0.5,
+        distances_m: Sequence[Mapping[int, float] | None] | None = None,
+    ) -> None:
+        if len(desired) != len(agent_ids):
+            raise ValueError("one desired-bearing map per follower")
+        for aid, d in zip(agent_ids, desired, strict=True):
+            if not d:
+                raise ValueError(f"follower {aid} has no neighbours")
+        self.agent_ids = tuple(agent_ids)
+        self.n = len(self.agent_ids)
+        self.neighbours = tuple(tuple(sorted(d)) for d in desired)
+        counts = [len(nb) for nb in self.neighbours]
+        self.m = sum(counts)
+        self.starts = np.cumsum([0, *counts[:-1]]).astype(np.intp)
+        self.owner = np.repeat(np.arange(self.n), counts)
+        self.g_star = np.array(
+            [
+                np.asarray(d[j], dtype=float)
+                for d, nb in zip(desired, self.neighbours, strict=True)
+                for j in nb
+            ]
+        ).reshape(self.m, 3)
+        dist: list[float | None] | None = None
+        if distances_m is not None:
+            dist = [
+                None if dm is None else dm.get(j)
+                for dm, nb in zip(distances_m, self.neighbours, strict=True)
+                for j in nb
+            ]
+        self._check(controller)
+        self.controller = controller
+        self.estimators: RateEstimators = estimator_batch(estimator_factory, dist, self.m)
+        self.stale_after_s = stale_after_s
+
+    def _check(self, controller: Controller) -> None:
+        if controller.n_agents != self.n:
+            raise ValueError(f"a controller of {controller.n_agents} agents for {self.n} followers")
+
+    def reset(self) -> None:
+        self.controller.reset()
+        self.estimators.reset()
+
+    def set_controller(self, controller: Controller) -> None:
+        """Switch controllers; the new one starts from rest."""
+        self._check(controller)
+        controller.reset()
+        self.controller = controller
+
+    def observe(self, t_s: float, g: FloatArray, idx: NDArray[np.intp] | None = None) -> BoolArray:
+        """Bearings ``g`` of edges ``idx`` (None: every edge, in order) measured at ``t_s``;
+        which samples were accepted."""
+        return self.estimators.update_many(t_s, g, idx)
+
+    def note_command(self, t_s: float, accel_m_s2: FloatArray) -> None:
+        """Follower ``k`` is commanded ``accel_m_s2[k]`` from ``t_s`` on (the known input)."""
+        self.estimators.known_input_many(t_s, accel_m_s2[self.owner])
+
+    def command(self, t_s: float) -> GroupStep:
+        """Every follower's command at time ``t_s`` from the latest estimates."""
+        est = self.estimators
+        times = est.times
+        stale = np.isnan(times) | (t_s - times > self.stale_after_s)
+        diff = est.bearings - self.g_star
+        rates = est.rates
+        any_stale = bool(stale.any())
+        if any_stale:  # a stale edge counts as at its desired bearing, at rest
+            diff = np.where(stale[:, None], 0.0, diff)
+            rates = np.where(stale[:, None], 0.0, rates)
+        e = -np.add.reduceat(diff, self.starts, axis=0)
+        eps = -np.add.reduceat(rates, self.starts, axis=0)
+        healthy = ~np.logical_or.reduceat(stale, self.starts)
+        out = self.controller.update_batch(t_s, e, eps, healthy if any_stale else None)
+        self.note_command(t_s, out.accel_m_s2)
+        return GroupStep(t_s, out, e, eps, healthy, stale)
+
+
 class BearingFollower:
+    """One follower (a ``FollowerGroup`` of one) with its bearings by neighbour id: the
+    companion's control core."""
+
     def __init__(
         self,
         agent_id: int,
@@ -57,74 +169,89 @@ class BearingFollower:
         stale_after_s: float = 0.5,
         distances_m: Mapping[int, float] | None = None,
     ) -> None:
-        if not desired:
-            raise ValueError(f"follower {agent_id} has no neighbours")
         self.agent_id = agent_id
-        self.neighbours = tuple(sorted(desired))
-        self._g_star = np.array([np.asarray(desired[j], dtype=float) for j in self.neighbours])
-        self.controller = controller
-        self._make_est = estimator_factory
-        self.distances_m = dict(distances_m) if distances_m is not None else None
-        self.estimators: dict[int, RateEstimator] = self._new_estimators()
-        self.stale_after_s = stale_after_s
+        self.group = FollowerGroup(
+            [agent_id],
+            [desired],
+            controller,
+            estimator_factory,
+            stale_after_s,
+            None if distances_m is None else [distances_m],
+        )
+        self.neighbours = self.group.neighbours[0]
+        self._col = {j: i for i, j in enumerate(self.neighbours)}
+        self._views: dict[int, RateEstimator] | None = None
 
-    def _new_estimators(self) -> dict[int, RateEstimator]:
-        if self.distances_m is None:
-            return {j: self._make_est() for j in self.neighbours}
-        return {j: self._make_est(distance_m=self.distances_m.get(j)) for j in self.neighbours}
+    @property
+    def controller(self) -> Controller:
+        return self.group.controller
+
+    @property
+    def stale_after_s(self) -> float:
+        return self.group.stale_after_s
+
+    @stale_after_s.setter
+    def stale_after_s(self, value: float) -> None:
+        self.group.stale_after_s = value
+
+    @property
+    def estimators(self) -> dict[int, RateEstimator]:
+        """Each neighbour's estimator (the edges of the group's batch)."""
+        if self._views is None:
+            est = self.group.estimators
+            self._views = {j: est.edge(i) for j, i in self._col.items()}
+        return self._views
 
     def reset(self) -> None:
-        self.controller.reset()
-        self.estimators = self._new_estimators()
+        self.group.reset()
+        self._views = None
 
     def note_command(self, t_s: float, accel_m_s2: FloatArray) -> None:
         """The follower's vehicle is commanded ``accel_m_s2`` [m/s²; ENU] from sensor time
         ``t_s`` on (the estimators' known input). ``command`` calls it with what it computes."""
-        for est in self.estimators.values():
-            est.known_input(t_s, accel_m_s2)
+        self.group.note_command(t_s, np.asarray(accel_m_s2, dtype=float).reshape(1, 3))
 
     def set_controller(self, controller: Controller) -> None:
         """Switch controllers (fleet command ``set-controller``); the new one starts from rest."""
-        controller.reset()
-        self.controller = controller
+        self.group.set_controller(controller)
 
     def observe(self, t_s: float, bearings: Mapping[int, FloatArray]) -> tuple[int, ...]:
         """Feed the bearings of one frame measured at sensor time ``t_s`` (neighbours may be
         missing from a frame). Returns the neighbours whose sample was refused."""
-        rejected = []
+        col = self._col
+        ok: dict[int, bool] = {}
+        idx: list[int] = []
+        rows: list[FloatArray] = []
         for j, g in bearings.items():
-            est = self.estimators.get(j)
-            if est is None or not est.update(t_s, g):
-                rejected.append(j)
-        return tuple(rejected)
+            i = col.get(j)
+            try:
+                ga = np.asarray(g, dtype=float) if i is not None else None
+            except (TypeError, ValueError):
+                ga = None
+            if i is None or ga is None or ga.shape != (3,):
+                ok[j] = False
+                continue
+            ok[j] = True
+            idx.append(i)
+            rows.append(ga)
+        if idx:
+            acc = self.group.observe(t_s, np.array(rows), np.array(idx, dtype=np.intp))
+            for i, a in zip(idx, acc.tolist(), strict=True):
+                ok[self.neighbours[i]] = a
+        return tuple(j for j, a in ok.items() if not a)
 
     def command(self, t_s: float, rejected: tuple[int, ...] = ()) -> FollowerStep:
         """Compute the command at time ``t_s`` from the latest estimates."""
-        stale = []
-        gs = []
-        rates = []
-        estimators = self.estimators
-        lim = self.stale_after_s
-        for k, j in enumerate(self.neighbours):
-            est = estimators[j]
-            last = est.t_s
-            if last is None or t_s - last > lim:
-                stale.append(j)
-                gs.append(self._g_star[k])
-                rates.append(_ZERO3)
-            else:
-                gs.append(est.bearing)
-                rates.append(est.rate)
-        e = -(np.array(gs) - self._g_star).sum(axis=0)
-        eps = -np.array(rates).sum(axis=0)
-        if stale:
+        step = self.group.command(t_s)
+        e, eps = step.e[0], step.eps[0]
+        if not bool(step.healthy[0]):
+            stale = tuple(
+                j for j, st in zip(self.neighbours, step.stale.tolist(), strict=True) if st
+            )
             zero = np.zeros(3)
             out = ControlOutput(t_s, zero, zero, False)
-            self.note_command(t_s, zero)
-            return FollowerStep(t_s, out, e, eps, False, tuple(stale), rejected)
-        out = self.controller.update(t_s, e, eps)
-        self.note_command(t_s, out.accel_m_s2)
-        return FollowerStep(t_s, out, e, eps, True, (), rejected)
+            return FollowerStep(t_s, out, e, eps, False, stale, rejected)
+        return FollowerStep(t_s, step.output.row(0), e, eps, True, (), rejected)
 
     def update(self, t_s: float, bearings: Mapping[int, FloatArray]) -> FollowerStep:
         """``observe`` a frame, then ``command`` at its time (the event-driven drive)."""

@@ -1,6 +1,8 @@
 """``fleet lab``: the in-process simulator (no network). Physics at a fixed step, sensing and
 control at their configured rates with zero-order hold, bearing noise, latency, dropout and
-disturbances as configured. The follower law is the same ``BearingFollower`` the companion runs.
+disturbances as configured. The follower law is the one the companion runs (``BearingFollower``
+is a ``FollowerGroup`` of one); the lab runs all followers as one group, each step's bearings of
+every edge as one array.
 
 Body-frame bearings (``sensors.frame: body``): a camera frame rotated back with the true attitude
 is the ENU frame, so the lab keeps ENU bearings and applies only what the body-frame path adds,
@@ -22,9 +24,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from companion.config import controller_for, follower_for, gains_of, limits_of
+from companion.config import controller_for, follower_group_for, gains_of, limits_of
 from companion.controllers import Controller, PDController, clamp_velocity
-from companion.follower import BearingFollower
 from fleet.metrics import Summary, e_m_series, summarize
 from formation.rotations import ENU_FROM_NED, NED_FROM_ENU, dcm_from_euler, perturbed_attitude
 from formation.scenario import Scenario
@@ -105,11 +106,10 @@ def simulate(
 
     rows_l = [sc.row(i) for i in sc.leader_ids]
     rows_f = [sc.row(i) for i in sc.follower_ids]
-    followers: list[BearingFollower] = []
-    for fid in sc.follower_ids:
-        ctrl = controller_factory() if controller_factory else controller_for(sc, kind)
-        followers.append(follower_for(sc, fid, ctrl))
-    nbr_rows = [[sc.row(j) for j in f.neighbours] for f in followers]
+    # the followers as one batch: every edge's bearing in one array, one controller call
+    ctrl = controller_factory() if controller_factory else controller_for(sc, kind)
+    group = follower_group_for(sc, sc.follower_ids, ctrl.with_agents(len(sc.follower_ids)))
+    nbr_rows = [[sc.row(j) for j in nb] for nb in group.neighbours]
     leader_traj = [sc.agent(i).reference() for i in sc.leader_ids]
     dists: list[tuple[int, Disturbance]] = []
     for fid in sc.follower_ids:
@@ -121,7 +121,8 @@ def simulate(
     p0 = p.copy()
     v = np.zeros_like(p)
     u_hold = np.zeros((len(rows_f), 3))
-    pending: deque[tuple[float, int, dict[int, FloatArray]]] = deque()  # (deliver_t, k, frame)
+    # (sensor time, bearings, their edges or None for all)
+    pending: deque[tuple[float, FloatArray, NDArray[np.intp] | None]] = deque()
 
     n_ctrl = n_steps // k_ctrl + 1
     t_log = np.empty(n_ctrl)
@@ -151,10 +152,12 @@ def simulate(
     l_index = {r: k for k, r in enumerate(rows_l)}
     quad_limits = QuadLimits()
 
-    # every sensed pair (follower k, neighbour j), follower by follower, neighbours in order
-    pair_i = np.array([rows_f[k] for k, f in enumerate(followers) for _ in f.neighbours], int)
+    # every sensed pair (follower k, neighbour j), follower by follower, neighbours in order:
+    # the group's edges
+    pair_i = np.array([rows_f[k] for k, nb in enumerate(group.neighbours) for _ in nb], int)
     pair_j = np.array([rj for rs in nbr_rows for rj in rs], dtype=int)
-    bounds = np.cumsum([0] + [len(f.neighbours) for f in followers]).tolist()
+    bounds = np.cumsum([0] + [len(nb) for nb in group.neighbours]).tolist()
+    n_f = len(rows_f)
     leader_vel = [
         _LeaderVelocities(traj, dt, sc.controller.limits.vel_max_m_s) for traj in leader_traj
     ]
@@ -178,25 +181,29 @@ def simulate(
                 g_all = d_all / dist_all[:, None]
             skip = (dist_all <= 1e-9) | (dist_all > max_range_m)
             every = not dropout and not skip.any()
-            for k, f in enumerate(followers):
-                a, b = bounds[k], bounds[k + 1]
-                frame: dict[int, FloatArray]
-                if every:
-                    frame = dict(zip(f.neighbours, g_all[a:b], strict=True))
-                else:
-                    frame = {}
-                    for e, j in zip(range(a, b), f.neighbours, strict=True):
-                        if skip[e]:
-                            continue
-                        if dropout and rng.random() < dropout:
-                            continue
-                        g = g_all[e]
-                        frame[j] = perturb(g, noise_deg, rng) if noise_deg > 0 and dropout else g
-                if noise_deg > 0 and not dropout and frame:
-                    # one draw for the whole frame: the same random stream as bearing by bearing
-                    noisy = perturb(np.array(list(frame.values())), noise_deg, rng)
-                    frame = dict(zip(frame, noisy, strict=True))
-                if att_error:
+            idx: NDArray[np.intp] | None = None
+            if every:
+                g_frame = g_all
+                if noise_deg > 0:  # one draw for the frame: the stream of bearing by bearing
+                    g_frame = perturb(g_all, noise_deg, rng)
+            else:
+                keep = []
+                rows = []
+                for e in range(len(pair_i)):
+                    if skip[e]:
+                        continue
+                    if dropout and rng.random() < dropout:
+                        continue
+                    g = g_all[e]
+                    keep.append(e)
+                    rows.append(perturb(g, noise_deg, rng) if noise_deg > 0 and dropout else g)
+                idx = np.array(keep, dtype=np.intp)
+                g_frame = np.array(rows, dtype=float).reshape(len(keep), 3)
+                if noise_deg > 0 and not dropout and keep:
+                    g_frame = perturb(g_frame, noise_deg, rng)
+            if att_error:
+                g_frame = g_frame.copy()
+                for k in range(n_f):
                     if sih_models is not None:
                         q_ = sih_models[rows_f[k]]
                         r_true = dcm_from_euler(q_.roll_rad, q_.pitch_rad, q_.yaw_rad)
@@ -207,17 +214,20 @@ def simulate(
                         r_true = dcm_from_euler(*attitude_from_thrust(u_hold[k], 0.0), 0.0)
                     err = att_bias + (att_rng.normal(0.0, att_noise, 3) if att_noise > 0 else 0.0)
                     e_enu = ENU_FROM_NED @ perturbed_attitude(r_true, err) @ r_true.T @ NED_FROM_ENU
-                    frame = {j: e_enu @ g for j, g in frame.items()}
-                pending.append((t, k, frame))
+                    a, b = bounds[k], bounds[k + 1]
+                    sel = range(a, b) if idx is None else np.nonzero((idx >= a) & (idx < b))[0]
+                    for r_ in sel:
+                        g_frame[r_] = e_enu @ g_frame[r_]
+            if idx is None or len(idx):
+                pending.append((t, g_frame, idx))
         while pending and pending[0][0] + latency_s <= t + 1e-12:
-            t_meas, k, frame = pending.popleft()
-            followers[k].observe(t_meas, frame)
+            t_meas, g_frame, idx = pending.popleft()
+            group.observe(t_meas, g_frame, idx)
         if step % k_ctrl == 0:
-            for k, f in enumerate(followers):
-                out = f.command(t)
-                u_hold[k] = out.accel_m_s2
-                saturated += int(out.output.saturated)
-                stale_steps += int(not out.healthy)
+            gstep = group.command(t)
+            u_hold[:] = gstep.accel_m_s2
+            saturated += int(np.count_nonzero(gstep.output.saturated))
+            stale_steps += n_f - int(np.count_nonzero(gstep.healthy))
             t_log[n_log] = t
             pos_log[n_log] = p
             u_log[n_log] = u_hold
