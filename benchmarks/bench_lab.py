@@ -1,6 +1,8 @@
 """Benchmark: wall time of a 100 s, 10-agent ``fleet lab`` run (the paper scenario), per controller.
 
-Writes benchmarks/results/lab.json. Goal (issue 2): under 5 s on the 2-core reference machine.
+Writes benchmarks/results/lab.json with the median and minimum of ``--repeat`` runs per
+controller and the machine's load average before and after (the 2-core machine is shared: the
+minimum is the least disturbed run). Goal (issue 12): at most 1 s.
 Run: .venv/bin/python benchmarks/bench_lab.py [--repeat N]
 """
 
@@ -22,11 +24,13 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--repeat", type=int, default=7)
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "lab.json"))
     args = ap.parse_args()
     sc = load_scenario(ROOT / "configs" / "paper10.yaml")
     results: dict[str, dict[str, float]] = {}
+    load_before = os.getloadavg()
+    simulate(sc, "sta")  # warm-up: imports, caches
     for kind in ("sta", "pd"):
         times = []
         for _ in range(args.repeat):
@@ -36,13 +40,15 @@ def main() -> None:
         results[kind] = {
             "wall_s_median": statistics.median(times),
             "wall_s_min": min(times),
+            "wall_s_all": [round(x, 4) for x in times],
             "sim_s": sc.duration_s,
             "realtime_factor": sc.duration_s / statistics.median(times),
             "median_e_m": res.summary.table_ii["median"],
         }
         print(
-            f"{kind}: 100 s of 10 agents in {statistics.median(times):.2f} s (median of "
-            f"{args.repeat}), {results[kind]['realtime_factor']:.0f}x real time"
+            f"{kind}: 100 s of 10 agents in {statistics.median(times):.3f} s (median of "
+            f"{args.repeat}, min {min(times):.3f} s), {results[kind]['realtime_factor']:.0f}x "
+            "real time"
         )
     out = {
         "benchmark": "fleet lab, paper10, 100 s, physics 1 kHz, sensing/control 50 Hz",
@@ -50,7 +56,10 @@ def main() -> None:
             "cpus": os.cpu_count(),
             "python": platform.python_version(),
             "processor": platform.processor() or platform.machine(),
+            "load_avg_before": [round(x, 2) for x in load_before],
+            "load_avg_after": [round(x, 2) for x in os.getloadavg()],
         },
+        "repeat": args.repeat,
         "results": results,
     }
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)

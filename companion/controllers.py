@@ -117,21 +117,34 @@ def clamp_accel(u: FloatArray, limits: Limits) -> tuple[FloatArray, bool]:
 def clamp_accel_batch(u: FloatArray, limits: Limits) -> tuple[FloatArray, NDArray[np.bool_]]:
     """``clamp_accel`` on the rows of ``u`` ``(n, 3)``: the clamped rows (a new array) and which
     rows a clamp changed (a non-finite row is zero and counts as clamped)."""
-    u = np.array(u, dtype=float)  # a copy: scaled in place below
-    finite = _all_rows(u)
-    if not finite.all():
-        u[~finite] = 0.0
+    return _clamp_rows(np.array(u, dtype=float), limits)
+
+
+_any = np.logical_or.reduce
+_all = np.logical_and.reduce
+
+
+def _clamp_rows(
+    u: FloatArray, limits: Limits, finite: bool = False
+) -> tuple[FloatArray, NDArray[np.bool_]]:
+    """``clamp_accel_batch`` scaling ``u`` in place (``finite``: every row is known finite)."""
+    bad = None
+    if not finite:
+        bad = ~_all(np.isfinite(u), axis=1)
+        if _any(bad):
+            u[bad] = 0.0
     h_max = limits.horizontal_max_m_s2
     h = np.hypot(u[:, 0], u[:, 1])
     tilt = h > h_max
-    if tilt.any():
+    if _any(tilt):
         u[tilt, :2] *= (h_max / h[tilt])[:, None]
     a_max = limits.accel_max_m_s2
-    nrm = np.sqrt(np.einsum("ij,ij->i", u, u))
+    nrm = np.sqrt(np.add.reduce(u * u, axis=1))
     big = nrm > a_max
-    if big.any():
+    if _any(big):
         u[big] *= (a_max / nrm[big])[:, None]
-    return u, tilt | big | ~finite
+    active = tilt | big
+    return u, active if bad is None else active | bad
 
 
 def clamp_velocity(v: FloatArray, limits: Limits) -> tuple[FloatArray, bool]:
@@ -170,9 +183,15 @@ class Controller(Protocol):
     def reset(self) -> None: ...
 
 
+def _finite(*xs: FloatArray) -> bool:
+    """Every element of ``xs`` is finite (a finite sum cannot hide an inf or a NaN; a sum that
+    overflows says no, and the caller takes the path that checks row by row)."""
+    return math.isfinite(sum(float(np.add.reduce(x, axis=None)) for x in xs))
+
+
 def _all_rows(x: FloatArray) -> NDArray[np.bool_]:
     """Which rows of ``x`` ``(n, 3)`` are finite."""
-    return np.asarray(np.isfinite(x).all(axis=1), dtype=bool)
+    return np.asarray(_all(np.isfinite(x), axis=1), dtype=bool)
 
 
 def _rows(e: FloatArray, eps: FloatArray, n: int) -> tuple[FloatArray, FloatArray]:
@@ -237,34 +256,43 @@ class STAController:
         active: NDArray[np.bool_] | None = None,
     ) -> BatchOutput:
         e, eps = _rows(e, eps, self.n_agents)
-        with np.errstate(invalid="ignore", over="ignore"):  # bad rows are found, not warned
+        n = self.n_agents
+        ok: NDArray[np.bool_] | None = None  # None: every row runs the law
+        if active is None and math.isfinite(t_s) and _finite(e, eps):
             s = eps + self.k0 * e
-            ok = _all_rows(s)
-            if not math.isfinite(t_s):
-                ok = np.zeros(self.n_agents, dtype=bool)
+        else:
+            with np.errstate(invalid="ignore", over="ignore"):  # bad rows found, not warned
+                s = eps + self.k0 * e
+            ok = _all_rows(s) if math.isfinite(t_s) else np.zeros(n, dtype=bool)
             if active is not None:
                 ok = ok & active
-            every = bool(ok.all())
-            t_prev = self._t_prev
-            # dν = −k2 sign(s) dt with dt since the agent's last update: none on its first, nor
-            # on a time that does not advance; the time kept is the latest seen
-            adv = ok & (t_prev < t_s)  # NaN (no update yet): False
-            sg = np.sign(s)
-            nu = self._nu
-            if adv.any():
-                step = nu - self.k2 * sg * (t_s - t_prev)[:, None]
-                nu = step if bool(adv.all()) else np.where(adv[:, None], step, nu)
-            raw = nu - self.k1 * np.sqrt(np.abs(s)) * sg
+            if _all(ok):
+                ok = None
+        t_prev = self._t_prev
+        # dν = −k2 sign(s) dt with dt since the agent's last update: none on its first, nor on
+        # a time that does not advance; the time kept is the latest seen
+        adv = t_prev < t_s  # NaN (no update yet): False
+        if ok is not None:
+            adv &= ok
+        sg = np.sign(s)
+        nu = self._nu
+        if _any(adv):
+            step = nu - self.k2 * sg * (t_s - t_prev)[:, None]
+            nu = step if _all(adv) else np.where(adv[:, None], step, nu)
+        raw = nu - self.k1 * np.sqrt(np.abs(s)) * sg
         new_t = np.fmax(t_prev, t_s)  # fmax(NaN, t) = t
-        if not every:
+        if ok is not None:
             raw = np.where(ok[:, None], raw, np.nan)
             s = np.where(ok[:, None], s, np.nan)
             new_t = np.where(ok, new_t, t_prev)
         self._nu = nu  # never written in place: the ``nu`` handed out stays valid
         self._t_prev = new_t
-        u, sat = clamp_accel_batch(raw, self.limits)  # bad rows: NaN raw → zero, saturated
-        if active is not None and not every:
+        # bad rows: NaN raw → zero, saturated
+        u, sat = _clamp_rows(raw.copy(), self.limits, ok is None and _finite(raw))
+        if active is not None and ok is not None:
             sat &= active  # an inactive row is not a saturated one
+        if ok is None:
+            ok = np.ones(n, dtype=bool)
         return BatchOutput(t_s, u, raw, sat, ok, s=s, nu=nu)
 
 
@@ -305,14 +333,20 @@ class PDController:
         active: NDArray[np.bool_] | None = None,
     ) -> BatchOutput:
         e, eps = _rows(e, eps, self.n_agents)
-        with np.errstate(invalid="ignore", over="ignore"):
+        if _finite(e, eps):
             raw = self.sign * (self.k0 * e + self.k1 * eps)
-        ok = _all_rows(raw)
-        if active is not None:
+            ok = np.ones(self.n_agents, dtype=bool)
+            clean = True
+        else:
+            with np.errstate(invalid="ignore", over="ignore"):  # bad rows found, not warned
+                raw = self.sign * (self.k0 * e + self.k1 * eps)
+            ok = _all_rows(raw)
+            clean = False
+        if active is not None and not _all(active):
             ok = ok & active
-            if not ok.all():
-                raw = np.where(active[:, None], raw, 0.0)
-        u, sat = clamp_accel_batch(raw, self.limits)  # non-finite rows: zero, saturated
+            raw = np.where(active[:, None], raw, 0.0)
+        # non-finite rows: zero, saturated
+        u, sat = _clamp_rows(raw.copy(), self.limits, clean and _finite(raw))
         return BatchOutput(t_s, u, raw, sat, ok)
 
 

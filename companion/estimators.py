@@ -62,10 +62,15 @@ class RateEstimator(Protocol):
     def reset(self) -> None: ...
 
 
+_all = np.logical_and.reduce
+
+
 class RateEstimators(Protocol):
-    """A batch of ``n`` estimators (edges), each as ``RateEstimator`` describes one."""
+    """A batch of ``n`` estimators (edges), each as ``RateEstimator`` describes one;
+    ``uses_input``: whether ``known_input_many`` does anything."""
 
     n: int
+    uses_input: bool
 
     @property
     def bearings(self) -> FloatArray: ...
@@ -89,6 +94,8 @@ class RateEstimators(Protocol):
 
 class _NoInput:
     """For estimators that do not use the follower's own acceleration."""
+
+    uses_input = False
 
     def known_input(self, t_s: float, accel_m_s2: FloatArray) -> bool:
         return True
@@ -153,20 +160,26 @@ class FiniteDifference(_NoInput):
         """Samples ``g`` ``(k, 3)`` of edges ``idx`` (distinct; None: all ``n`` in order), all
         measured at ``t_s``. Returns which were accepted (finite, newer than the edge's last)."""
         g = np.asarray(g, dtype=float)
+        if idx is not None:
+            idx = np.asarray(idx, dtype=np.intp)
+            if len(set(idx.tolist())) != len(idx):
+                raise ValueError("update_many: an edge appears twice")
         t_prev = self._t if idx is None else self._t[idx]
         if g.shape != (len(t_prev), 3):
             raise ValueError(f"g must have shape ({len(t_prev)}, 3), got {g.shape}")
-        if idx is not None and len(np.unique(idx)) != len(idx):
-            raise ValueError("update_many: an edge appears twice")
-        ok = np.isfinite(g).all(axis=1) & ~(t_prev >= t_s)  # NaN (no sample yet): newer
+        ok = _all(np.isfinite(g), axis=1) & ~(t_prev >= t_s)  # NaN (no sample yet): newer
         if not math.isfinite(t_s):
             ok[:] = False
+        every = bool(_all(ok))
         gap = t_s - t_prev
-        near = gap <= self.max_gap_s  # NaN: False
+        near = (gap <= self.max_gap_s)[:, None]  # NaN: False
         g_prev = self._g if idx is None else self._g[idx]
-        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            rate = np.where(near[:, None], (g - g_prev) / gap[:, None], 0.0)
-        if idx is None and bool(ok.all()):
+        if every:  # finite samples, gaps > 0 or NaN: nothing to warn about
+            rate = np.where(near, (g - g_prev) / gap[:, None], 0.0)
+        else:
+            with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+                rate = np.where(near, (g - g_prev) / gap[:, None], 0.0)
+        if idx is None and every:
             self._g, self._rate, self._t = g.copy(), rate, np.full(self.n, float(t_s))
             return ok
         rows = (np.arange(self.n) if idx is None else np.asarray(idx))[ok]
@@ -247,6 +260,7 @@ class EstimatorList:
 
     def reset(self) -> None:
         self.items = [make() for make in self._makers]
+        self.uses_input = not all(isinstance(e, _NoInput) for e in self.items)
 
     @property
     def bearings(self) -> FloatArray:

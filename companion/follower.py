@@ -19,6 +19,7 @@ neighbour's prior distance (the desired one) to the estimators that use it.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
@@ -30,6 +31,7 @@ from companion.estimators import RateEstimator, RateEstimators, estimator_batch
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
+_any = np.logical_or.reduce
 
 
 @dataclass(frozen=True)
@@ -135,22 +137,27 @@ class FollowerGroup:
 
     def note_command(self, t_s: float, accel_m_s2: FloatArray) -> None:
         """Follower ``k`` is commanded ``accel_m_s2[k]`` from ``t_s`` on (the known input)."""
-        self.estimators.known_input_many(t_s, accel_m_s2[self.owner])
+        if self.estimators.uses_input:
+            self.estimators.known_input_many(t_s, accel_m_s2[self.owner])
 
     def command(self, t_s: float) -> GroupStep:
         """Every follower's command at time ``t_s`` from the latest estimates."""
         est = self.estimators
         times = est.times
-        stale = np.isnan(times) | (t_s - times > self.stale_after_s)
+        # NaN (no sample yet): stale; a NaN time makes no sample late (the controller refuses it)
+        late = np.isnan(times) if math.isnan(t_s) else ~(t_s - times <= self.stale_after_s)
+        stale: BoolArray = late
         diff = est.bearings - self.g_star
         rates = est.rates
-        any_stale = bool(stale.any())
+        any_stale = bool(_any(stale))
         if any_stale:  # a stale edge counts as at its desired bearing, at rest
             diff = np.where(stale[:, None], 0.0, diff)
             rates = np.where(stale[:, None], 0.0, rates)
+            healthy = ~np.logical_or.reduceat(stale, self.starts)
+        else:
+            healthy = np.ones(self.n, dtype=bool)
         e = -np.add.reduceat(diff, self.starts, axis=0)
         eps = -np.add.reduceat(rates, self.starts, axis=0)
-        healthy = ~np.logical_or.reduceat(stale, self.starts)
         out = self.controller.update_batch(t_s, e, eps, healthy if any_stale else None)
         self.note_command(t_s, out.accel_m_s2)
         return GroupStep(t_s, out, e, eps, healthy, stale)
@@ -219,13 +226,22 @@ class BearingFollower:
         """Feed the bearings of one frame measured at sensor time ``t_s`` (neighbours may be
         missing from a frame). Returns the neighbours whose sample was refused."""
         col = self._col
+        nb = self.neighbours
+        if len(bearings) == len(nb) and all(j in bearings for j in nb):  # the usual frame
+            try:
+                g = np.array([bearings[j] for j in nb], dtype=float)
+            except (TypeError, ValueError):
+                g = None
+            if g is not None and g.shape == (len(nb), 3):
+                acc = self.group.observe(t_s, g).tolist()
+                return tuple(j for j in bearings if not acc[col[j]])
         ok: dict[int, bool] = {}
         idx: list[int] = []
         rows: list[FloatArray] = []
-        for j, g in bearings.items():
+        for j, gj in bearings.items():
             i = col.get(j)
             try:
-                ga = np.asarray(g, dtype=float) if i is not None else None
+                ga = np.asarray(gj, dtype=float) if i is not None else None
             except (TypeError, ValueError):
                 ga = None
             if i is None or ga is None or ga.shape != (3,):
@@ -235,9 +251,9 @@ class BearingFollower:
             idx.append(i)
             rows.append(ga)
         if idx:
-            acc = self.group.observe(t_s, np.array(rows), np.array(idx, dtype=np.intp))
-            for i, a in zip(idx, acc.tolist(), strict=True):
-                ok[self.neighbours[i]] = a
+            acc_ = self.group.observe(t_s, np.array(rows), np.array(idx, dtype=np.intp))
+            for i, a in zip(idx, acc_.tolist(), strict=True):
+                ok[nb[i]] = a
         return tuple(j for j, a in ok.items() if not a)
 
     def command(self, t_s: float, rejected: tuple[int, ...] = ()) -> FollowerStep:
