@@ -2,7 +2,8 @@
 
 Writes benchmarks/results/lab.json with the median and minimum of ``--repeat`` runs per
 controller and the machine's load average before and after (the 2-core machine is shared: the
-minimum is the least disturbed run). Goal (issue 12): at most 1 s.
+minimum is the least disturbed run; the process's CPU time is recorded too). Goal (issue 12):
+at most 1 s.
 Run: .venv/bin/python benchmarks/bench_lab.py [--repeat N]
 """
 
@@ -33,14 +34,17 @@ def main() -> None:
     simulate(sc, "sta")  # warm-up: imports, caches
     for kind in ("sta", "pd"):
         times = []
+        cpu = []
         for _ in range(args.repeat):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             res = simulate(sc, kind)
             times.append(time.perf_counter() - t0)
+            cpu.append(time.process_time() - c0)
         results[kind] = {
             "wall_s_median": statistics.median(times),
             "wall_s_min": min(times),
             "wall_s_all": [round(x, 4) for x in times],
+            "cpu_s_median": statistics.median(cpu),  # this process's CPU time (less load-bound)
             "sim_s": sc.duration_s,
             "realtime_factor": sc.duration_s / statistics.median(times),
             "median_e_m": res.summary.table_ii["median"],

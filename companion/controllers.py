@@ -183,10 +183,21 @@ class Controller(Protocol):
     def reset(self) -> None: ...
 
 
-def _finite(*xs: FloatArray) -> bool:
-    """Every element of ``xs`` is finite (a finite sum cannot hide an inf or a NaN; a sum that
-    overflows says no, and the caller takes the path that checks row by row)."""
-    return math.isfinite(sum(float(np.add.reduce(x, axis=None)) for x in xs))
+def _finite(x: FloatArray, y: FloatArray | None = None) -> bool:
+    """Every element of ``x`` (and ``y``) is finite (a finite sum cannot hide an inf or a NaN;
+    a sum that overflows says no, and the caller takes the path that checks row by row)."""
+    total = float(np.add.reduce(x, axis=None))
+    if y is not None:
+        total += float(np.add.reduce(y, axis=None))
+    return math.isfinite(total)
+
+
+@functools.lru_cache(maxsize=64)
+def _ones(n: int) -> NDArray[np.bool_]:
+    """``n`` True, read-only (``BatchOutput.ok`` when every row ran the law)."""
+    out = np.ones(n, dtype=bool)
+    out.flags.writeable = False
+    return out
 
 
 def _all_rows(x: FloatArray) -> NDArray[np.bool_]:
@@ -292,7 +303,7 @@ class STAController:
         if active is not None and ok is not None:
             sat &= active  # an inactive row is not a saturated one
         if ok is None:
-            ok = np.ones(n, dtype=bool)
+            ok = _ones(n)
         return BatchOutput(t_s, u, raw, sat, ok, s=s, nu=nu)
 
 
@@ -335,7 +346,7 @@ class PDController:
         e, eps = _rows(e, eps, self.n_agents)
         if _finite(e, eps):
             raw = self.sign * (self.k0 * e + self.k1 * eps)
-            ok = np.ones(self.n_agents, dtype=bool)
+            ok = _ones(self.n_agents)
             clean = True
         else:
             with np.errstate(invalid="ignore", over="ignore"):  # bad rows found, not warned

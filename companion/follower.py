@@ -115,6 +115,8 @@ class FollowerGroup:
         self.controller = controller
         self.estimators: RateEstimators = estimator_batch(estimator_factory, dist, self.m)
         self.stale_after_s = stale_after_s
+        self._all_healthy = np.ones(self.n, dtype=bool)
+        self._all_healthy.flags.writeable = False  # handed out by every healthy step
 
     def _check(self, controller: Controller) -> None:
         if controller.n_agents != self.n:
@@ -155,7 +157,7 @@ class FollowerGroup:
             rates = np.where(stale[:, None], 0.0, rates)
             healthy = ~np.logical_or.reduceat(stale, self.starts)
         else:
-            healthy = np.ones(self.n, dtype=bool)
+            healthy = self._all_healthy
         e = -np.add.reduceat(diff, self.starts, axis=0)
         eps = -np.add.reduceat(rates, self.starts, axis=0)
         out = self.controller.update_batch(t_s, e, eps, healthy if any_stale else None)

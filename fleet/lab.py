@@ -177,10 +177,14 @@ def simulate(
             d_all = p[pair_j] - p[pair_i]
             # |d| with each pair's BLAS dot (as ``d @ d`` pair by pair), in one call
             dist_all = np.sqrt(np.matmul(d_all[:, None, :], d_all[:, :, None])[:, 0, 0])
-            with np.errstate(divide="ignore", invalid="ignore"):
-                g_all = d_all / dist_all[:, None]
             skip = (dist_all <= 1e-9) | (dist_all > max_range_m)
-            every = not dropout and not skip.any()
+            any_skip = bool(np.logical_or.reduce(skip))
+            if any_skip:  # a coincident pair (or NaN) divides by zero: skipped below
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    g_all = d_all / dist_all[:, None]
+            else:
+                g_all = d_all / dist_all[:, None]
+            every = not dropout and not any_skip
             idx: NDArray[np.intp] | None = None
             if every:
                 g_frame = g_all
