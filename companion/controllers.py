@@ -296,7 +296,8 @@ class STAController:
             raw = np.where(ok[:, None], raw, np.nan)
             s = np.where(ok[:, None], s, np.nan)
             new_t = np.where(ok, new_t, t_prev)
-        self._nu = nu  # never written in place: the ``nu`` handed out stays valid
+        nu.flags.writeable = False  # handed out (``BatchOutput.nu``): never written in place
+        self._nu = nu
         self._t_prev = new_t
         # bad rows: NaN raw → zero, saturated
         u, sat = _clamp_rows(raw.copy(), self.limits, ok is None and _finite(raw))
