@@ -16,6 +16,7 @@ from formation.scenario import Scenario, load_scenario
 from formation.schema import TOPIC_LEVEL
 from formation.signing import read_key
 from sitl_shim.external import ExternalOptions, run_external
+from sitl_shim.partition import parse_vehicles
 from sitl_shim.server import Shim, ShimOptions, local_offset
 from sitl_shim.udp import PortInUseError
 
@@ -46,6 +47,13 @@ autopilots booted at different times, the scenario's autopilot_clocks (boot_spre
 boot_offsets_s) give each vehicle its own boot clock; then use --clock utc, which stamps
 frames and shim/status with this computer's UTC clock — the fleet clock of companions run
 with --clock utc, which map each autopilot's clock by TIMESYNC (realtime, --speed 1 only).
+
+Partitions: --vehicles 1-60 simulates only those agents (their ports as above, so partitions on
+one machine never collide), and measures their bearings to every neighbour: each partition
+publishes the truth of its vehicles that others measure on swarm/<fleet>/shim/truth/<ids> at the
+sensing rate and reads the others', carried forward with its velocity; a neighbour whose truth
+is missing or older than --truth-max-age gives no bearing (counted in shim/status "remote").
+Partitions need --clock utc (a clock separate processes share) and cannot run --lockstep.
 """
 
 EPILOG = """\
@@ -54,9 +62,13 @@ examples:
   sitl-shim configs/paper10.yaml --lockstep --record out/truth.npz --duration 100
   sitl-shim configs/paper10.yaml --set spawn=ground --set sensors.noise_deg=0.2
   mosquitto_sub -t 'swarm/paper10/3/bearings'           # watch vehicle 3's sensor
+  sitl-shim big.yaml --clock utc --vehicles 1-60 --record out/truth.npz   # two partitions
+  sitl-shim big.yaml --clock utc --vehicles 61-120 --record out/truth.npz # (truth.61-120.npz)
 
 The record (--record, NPZ) is rewritten atomically every 10 s and on exit (also on SIGINT and
 SIGTERM): t_s, ids, pos/vel/acc, commands, disturbances, custom_mode, armed, meta_json.
+A partition writes its own vehicles to PATH with its ids before the suffix (truth.1-60.npz);
+`fleet report` merges the truth.*.npz of a run directory that has no truth.npz.
 """
 
 
@@ -159,8 +171,27 @@ def build_parser() -> argparse.ArgumentParser:
         "every vehicle, or a directory of vehicle<id>.key files as `fleet secrets` writes); "
         "the rest are dropped and counted (shim/status signing_rejected)",
     )
+    p.add_argument(
+        "--vehicles",
+        metavar="IDS",
+        help="run a partition: only these agent ids (e.g. 1-60, or 1-5,9), sharing ground "
+        "truth with the partitions that run the others over MQTT (needs --clock utc)",
+    )
+    p.add_argument(
+        "--truth-max-age",
+        type=float,
+        default=0.1,
+        metavar="S",
+        help="with --vehicles: another partition's truth older than S seconds gives no "
+        "bearing (default 0.1)",
+    )
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     return p
+
+
+def partition_record_path(path: Path, label: str) -> Path:
+    """``out/truth.npz`` for partition ``1-60`` → ``out/truth.1-60.npz``."""
+    return path.with_name(f"{path.stem}.{label}{path.suffix}")
 
 
 def parse_instances(text: str, world: Scenario) -> dict[int, int]:
@@ -208,6 +239,13 @@ def options_from_args(args: argparse.Namespace, world: Scenario) -> ShimOptions:
     broker = broker_from_args(args)
     broker.ssl_context()  # a bad certificate file is a usage error, now
     keys = signing_keys(args.mavlink_key, world) if args.mavlink_key is not None else None
+    part = None if args.vehicles is None else parse_vehicles(args.vehicles, world.ids)
+    if not args.truth_max_age > 0:
+        raise ConfigError("--truth-max-age", f"must be > 0, got {args.truth_max_age!r}")
+    # lockstep and the clock are checked by Shim (sitl_shim.server._check_partition)
+    record = args.record
+    if part is not None and record is not None:
+        record = partition_record_path(record, part.label)
     return ShimOptions(
         signing_keys=keys,
         physics_hz=float(args.physics_hz),
@@ -218,12 +256,14 @@ def options_from_args(args: argparse.Namespace, world: Scenario) -> ShimOptions:
         lockstep=bool(args.lockstep),
         speed=float(args.speed),
         lockstep_timeout_s=float(args.lockstep_timeout),
-        record_path=args.record,
+        record_path=record,
         base_port=int(args.base_port),
         duration_s=args.duration,
         clock=str(args.clock),
         host=args.bind,
         follow_peer=bool(args.follow_peer),
+        vehicles=None if part is None else part.ids,
+        truth_max_age_s=float(args.truth_max_age),
     )
 
 
@@ -287,6 +327,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.px4_instances:
             if args.lockstep:
                 raise ConfigError("--px4-instances", "real PX4 runs in real time: no --lockstep")
+            if args.vehicles:
+                raise ConfigError("--vehicles", "partitions are of emulated vehicles, not PX4's")
             if world.origin is None:
                 raise ConfigError("origin", "external PX4 vehicles need the scenario's origin")
             broker = broker_from_args(args)

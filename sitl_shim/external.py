@@ -45,12 +45,13 @@ from numpy.typing import NDArray
 from pymavlink.dialects.v20 import common as mavlink
 
 from formation.mqtt import BrokerSpec
-from formation.rotations import dcm_from_quat, quat_from_rotvec, quat_multiply
+from formation.rotations import dcm_from_quat
 from formation.scenario import Scenario
 from sitl_shim.px4_modes import custom_mode_name
 from sitl_shim.record import GroundTruth, write_npz_atomic
 from sitl_shim.sensors import BearingSensors, encode_frame
 from sitl_shim.server import MqttPublisher
+from sitl_shim.truth import CarriedTruth, Sample, TruthState
 from sitl_shim.udp import MavlinkCodec
 
 log = logging.getLogger("sitl_shim.external")
@@ -60,38 +61,12 @@ EARTH_R_M = 6_371_000.0
 DISPLAY_LOCAL = 19450  # PX4 instance N binds 19450+N ...
 DISPLAY_REMOTE = 19410  # ... and sends to 19410+N
 TRUTH_INTERVAL_US = 20_000  # ask for HIL_STATE_QUATERNION at 50 Hz
-NAN3 = np.full(3, math.nan)
-
-
-@dataclass(frozen=True)
-class TruthState:
-    """One vehicle's ground truth as the record and the sensors read it (ENU, SI)."""
-
-    pos_enu_m: FloatArray
-    vel_enu_m_s: FloatArray
-    quat_wxyz: tuple[float, float, float, float]
-    custom_mode: int
-    armed: bool
-    age_s: float  # since the sample it comes from
-    acc_enu_m_s2: FloatArray = field(default_factory=lambda: NAN3.copy())
-    cmd_accel_enu_m_s2: FloatArray = field(default_factory=lambda: NAN3.copy())
-    cmd_vel_enu_m_s: FloatArray = field(default_factory=lambda: NAN3.copy())
-    dist_enu_m_s2: FloatArray = field(default_factory=lambda: NAN3.copy())
-
-
-@dataclass
-class _Sample:
-    t_s: float
-    pos: FloatArray
-    vel: FloatArray
-    quat: tuple[float, float, float, float]
-    rates: FloatArray = field(default_factory=lambda: np.zeros(3))  # body FRD [rad/s]
 
 
 SMOOTH_TAU_S = 0.1  # see TruthTracker: how long a quantised position sample counts
 
 
-class TruthTracker:
+class TruthTracker(CarriedTruth):
     """The latest truth of every vehicle from its SIH display link (pure; times passed in).
 
     HIL_STATE_QUATERNION carries the position as 1e-7° of latitude/longitude (1.1 cm north,
@@ -103,10 +78,9 @@ class TruthTracker:
     never lags a steady motion, which the velocity carries)."""
 
     def __init__(self, origin_lat_deg: float, origin_lon_deg: float, origin_alt_m: float) -> None:
+        super().__init__()
         self.lat0, self.lon0, self.alt0 = origin_lat_deg, origin_lon_deg, origin_alt_m
         self._cos0 = math.cos(math.radians(origin_lat_deg))
-        self._samples: dict[int, _Sample] = {}
-        self._mode: dict[int, tuple[int, bool]] = {}
         self.stats = {"samples": 0, "heartbeats": 0, "rejected": 0}
 
     def enu_of(self, lat_deg: float, lon_deg: float, alt_m: float) -> FloatArray:
@@ -127,38 +101,18 @@ class TruthTracker:
             if not (np.isfinite(pos).all() and np.isfinite(vel).all() and np.isfinite(q).all()):
                 self.stats["rejected"] += 1
                 return
-            prev = self._samples.get(vid)
+            prev = self.sample(vid)
             if prev is not None and 0.0 < t_s - prev.t_s < 0.5:
                 dt = t_s - prev.t_s
                 pred = prev.pos + 0.5 * (prev.vel + vel) * dt
                 a = dt / (SMOOTH_TAU_S + dt)
                 pos = pred + a * (pos - pred)
-            self._samples[vid] = _Sample(t_s, pos, vel, (q[0], q[1], q[2], q[3]), w)
+            self.put(vid, Sample(t_s, pos, vel, (q[0], q[1], q[2], q[3]), w))
             self.stats["samples"] += 1
         elif kind == "HEARTBEAT" and msg.get_srcComponent() == 1:
             armed = bool(int(msg.base_mode) & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
-            self._mode[vid] = (int(msg.custom_mode), armed)
+            self.put_mode(vid, int(msg.custom_mode), armed)
             self.stats["heartbeats"] += 1
-
-    def known(self, vid: int) -> bool:
-        return vid in self._samples
-
-    def state(self, vid: int, t_s: float, max_age_s: float = 0.5) -> TruthState | None:
-        """Truth of ``vid`` at fleet time ``t_s`` (the last sample carried forward with its
-        velocity and body rates); None when there is none or it is older than ``max_age_s``."""
-        s = self._samples.get(vid)
-        if s is None:
-            return None
-        age = t_s - s.t_s
-        if age > max_age_s:
-            return None
-        dt = max(0.0, age)
-        mode, armed = self._mode.get(vid, (0, False))
-        q = s.quat
-        if dt > 0.0 and np.any(s.rates != 0.0):
-            qa = quat_multiply(np.array(s.quat), quat_from_rotvec(s.rates * dt))
-            q = (float(qa[0]), float(qa[1]), float(qa[2]), float(qa[3]))
-        return TruthState(s.pos + s.vel * dt, s.vel.copy(), q, mode, armed, age)
 
 
 @dataclass(frozen=True)

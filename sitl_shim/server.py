@@ -19,7 +19,7 @@ import contextlib
 import json
 import logging
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
@@ -34,6 +34,7 @@ from formation.rotations import dcm_from_euler
 from formation.scenario import Agent, Scenario
 from sitl_shim.clock import SimClock, missing_answers
 from sitl_shim.disturbances import disturbances_for
+from sitl_shim.partition import Partition, RemoteTruth, TruthMessage, boundary, encode_truth
 from sitl_shim.record import GroundTruth, write_npz_atomic
 from sitl_shim.sensors import BearingSensors, encode_frame
 from sitl_shim.signing import SignatureCheck
@@ -123,6 +124,10 @@ class ShimOptions:
     max_batch_ticks: int = 50  # physics ticks between two looks at the sockets ...
     max_batch_wall_s: float = 0.002  # ... or this much wall time (asyncio reads one datagram
     # per socket per loop iteration, so the loop must come round often)
+    vehicles: tuple[int, ...] | None = None  # a partition (sitl-shim --vehicles): simulate
+    # only these agents; their neighbours' truth comes from the other partitions over MQTT
+    # (sitl_shim.partition); None: every agent of the world
+    truth_max_age_s: float = 0.1  # a remote neighbour's truth older than this gives no bearing
 
 
 @dataclass
@@ -150,8 +155,12 @@ class MqttPublisher:
         identifier: str,
         max_queue: int = 10000,
         spec: BrokerSpec | None = None,
+        subscriptions: Sequence[str] = (),
+        on_message: Callable[[str, bytes], None] | None = None,
     ) -> None:
         self.spec = spec or BrokerSpec(host, port)
+        self.subscriptions = tuple(subscriptions)  # QoS 0, renewed on every connection
+        self.on_message = on_message
         self.host = self.spec.host
         self.port = self.spec.port
         self.identifier = identifier
@@ -181,6 +190,7 @@ class MqttPublisher:
     async def run(self) -> None:
         """Connect, publish, reconnect; runs until cancelled."""
         backoff_s = 0.1
+        reader: asyncio.Task[None] | None = None  # the subscriptions' reader, per connection
         while True:
             try:
                 async with aiomqtt.Client(
@@ -195,6 +205,7 @@ class MqttPublisher:
                     self.stats["connects"] += 1
                     backoff_s = 0.1
                     log.info("MQTT connected to %s", self.spec.describe())
+                    reader = await self._subscribe(client)
                     while True:
                         batch = [await self._q.get()]
                         while not self._q.empty():
@@ -224,8 +235,25 @@ class MqttPublisher:
             finally:
                 self.connected = False
                 self._drop_queued()
+                if reader is not None:
+                    reader.cancel()
+                    reader = None
             await asyncio.sleep(backoff_s)
             backoff_s = min(2.0, backoff_s * 2)
+
+    async def _subscribe(self, client: aiomqtt.Client) -> asyncio.Task[None] | None:
+        if not self.subscriptions:
+            return None
+        for topic in self.subscriptions:
+            await client.subscribe(topic, qos=0)
+        return asyncio.create_task(self._read(client), name="sitl-shim-mqtt-read")
+
+    async def _read(self, client: aiomqtt.Client) -> None:
+        """Hand every received message to ``on_message`` (in the event loop)."""
+        async for m in client.messages:
+            if self.on_message is not None:
+                p = m.payload
+                self.on_message(str(m.topic), bytes(p) if isinstance(p, bytes | bytearray) else b"")
 
 
 class Shim:
@@ -250,6 +278,9 @@ class Shim:
             )
         if o.clock == "utc" and o.speed != 1.0:
             raise ConfigError("--clock", f"utc needs --speed 1 (real time), got {o.speed:g}")
+        self.partition = None if o.vehicles is None else Partition(tuple(sorted(o.vehicles)))
+        if self.partition is not None:
+            _check_partition(self.partition, world, o)
         self.boot_offsets_s = world.autopilot_clocks.offsets(world.ids, world.seed)
         if o.lockstep and any(self.boot_offsets_s.values()):
             raise ConfigError(
@@ -264,8 +295,15 @@ class Shim:
             wall0_s=time.monotonic(),
         )
         factory = vehicle_factory or default_vehicle_factory
-        self.ids = world.ids
-        self.vehicles: dict[int, VehicleLike] = {a.id: factory(world, a) for a in world.agents}
+        p = self.partition
+        self.agents = [a for a in world.agents if p is None or p.owns(a.id)]
+        self.ids = tuple(a.id for a in self.agents)
+        self.vehicles: dict[int, VehicleLike] = {a.id: factory(world, a) for a in self.agents}
+        graph = {i: world.neighbours(i) for i in world.ids}
+        # a partition: the others' truth, and which of ours they need (sitl_shim.partition)
+        self.remote = None if p is None else RemoteTruth(p.ids, graph, o.truth_max_age_s)
+        self.boundary = () if p is None else boundary(p.ids, graph)
+        self._truth_seq = 0
         self.sensors = BearingSensors(
             world.sensors,
             {i: world.neighbours(i) for i in self.ids},
@@ -274,8 +312,15 @@ class Shim:
         )
         self.record = GroundTruth(self.ids, self._meta())
         self.endpoints: dict[int, MavlinkUdpEndpoint] = {}
+        # one client id per partition: MQTT hands a reused id's session to the newcomer
+        ident = f"sitl-shim-{world.fleet}" + ("" if p is None else f"-{p.label}")
         self.mqtt = MqttPublisher(
-            o.broker_host, o.broker_port, f"sitl-shim-{world.fleet}", spec=o.broker
+            o.broker_host,
+            o.broker_port,
+            ident,
+            spec=o.broker,
+            subscriptions=() if p is None else (f"swarm/{world.fleet}/shim/truth/+",),
+            on_message=None if self.remote is None else self._on_truth,
         )
         self.ready = asyncio.Event()
         self._wake = asyncio.Event()
@@ -313,6 +358,7 @@ class Shim:
             "sensing_hz": w.rates.sensing_hz,
             "roles": {str(a.id): a.role for a in w.agents},
             "sensors": w.sensors.model_dump(),
+            **({} if self.partition is None else {"partition": self.partition.label}),
         }
 
     # -- lifecycle --------------------------------------------------------------------------
@@ -322,9 +368,9 @@ class Shim:
         wall0 = time.monotonic()
         mqtt_task: asyncio.Task[None] | None = None
         try:
-            top = max(a.instance for a in self.world.agents)
+            top = max(a.instance for a in self.world.agents)  # the world's: partitions agree
             off = local_offset(top)
-            for a in self.world.agents:
+            for a in self.agents:
                 local = (o.host, o.base_port + off + a.instance)
                 remote = (o.host, o.base_port + a.instance)
                 keys = o.signing_keys or {}
@@ -338,9 +384,10 @@ class Shim:
             self.clock.reanchor(time.monotonic())
             self.ready.set()
             log.info(
-                "%d vehicles up (fleet %s, %s, %s), UDP %d..%d -> %d..%d",
+                "%d vehicles up (fleet %s%s, %s, %s), UDP %d..%d -> %d..%d",
                 len(self.ids),
                 self.world.fleet,
+                "" if self.partition is None else f", partition {self.partition.label}",
                 self.world.dynamics.kind,
                 "lockstep" if o.lockstep else f"realtime x{o.speed:g}",
                 o.base_port + off,
@@ -476,7 +523,12 @@ class Shim:
                 else None
             )
             positions = {i: np.asarray(s.pos_enu_m) for i, s in snaps.items()}
-            self.sensors.measure(fleet_ms, positions, att)
+            if self.remote is not None:
+                self._publish_truth(fleet_ms, snaps)
+                positions.update(self.remote.positions(fleet_ms))
+            frames = self.sensors.measure(fleet_ms, positions, att)
+            if self.remote is not None:
+                self.remote.count_bearings(fr.bearings for fr in frames)
             t_fleet = fleet_ms / 1000.0 if self.options.clock == "utc" else None
             self.record.append(tick / 1000.0, [snaps[i] for i in self.ids], t_fleet)
             self._frame_index += 1
@@ -498,6 +550,27 @@ class Shim:
             self.clock.hold(published_ms, time.monotonic())
             return True
         return False
+
+    def _on_truth(self, topic: str, payload: bytes) -> None:
+        if self.remote is not None and not topic.endswith(f"/{self.partition_label}"):
+            self.remote.on_payload(payload)
+
+    @property
+    def partition_label(self) -> str:
+        return "" if self.partition is None else self.partition.label
+
+    def _publish_truth(self, fleet_ms: int, snaps: Mapping[int, Any]) -> None:
+        """Our vehicles that other partitions measure: position and velocity at ``fleet_ms``."""
+        if not self.boundary:
+            return
+        self._truth_seq += 1
+        truth = {}
+        for i in self.boundary:
+            (x, y, z), (vx, vy, vz) = snaps[i].pos_enu_m, snaps[i].vel_enu_m_s
+            truth[i] = (float(x), float(y), float(z), float(vx), float(vy), float(vz))
+        msg = TruthMessage(self.partition_label, self._truth_seq, fleet_ms, truth)
+        topic = f"swarm/{self.world.fleet}/shim/truth/{self.partition_label}"
+        self.mqtt.publish(topic, encode_truth(msg))
 
     def _fleet_ms(self, tick: int) -> int:
         """The fleet clock [ms] at sim tick ``tick``: the tick itself (sim), or the system's UTC
@@ -556,6 +629,9 @@ class Shim:
                 for i, s in snaps.items()
             },
         }
+        if self.remote is not None:  # a partition: consumers merge statuses by vehicle id
+            doc["partition"] = self.partition_label
+            doc["remote"] = self.remote.stats.summary()
         signing = {
             str(i): dict(ep.codec.signing.rejected)
             for i, ep in self.endpoints.items()
@@ -605,6 +681,26 @@ class Shim:
                 log.error("cannot write the record %s: %s", path, exc)
 
         self._write_task = asyncio.create_task(write())
+
+
+def _check_partition(p: Partition, world: Scenario, o: ShimOptions) -> None:
+    """A partition runs in real time on the UTC fleet clock, which separate processes share."""
+    if not p.ids or any(i not in world.ids for i in p.ids):
+        raise ConfigError("--vehicles", f"must name agents of the scenario, got {p.label!r}")
+    if o.lockstep:
+        raise ConfigError(
+            "--vehicles",
+            "a partition cannot run --lockstep: separate shim processes share no sim clock "
+            "(and no lockstep gate); run each with --realtime --clock utc",
+        )
+    if o.clock != "utc":
+        raise ConfigError(
+            "--vehicles",
+            "partitions stamp their truth on a clock they share: run each with --clock utc "
+            "(and the companions with --clock utc)",
+        )
+    if o.truth_max_age_s <= 0:
+        raise ConfigError("--truth-max-age", f"must be > 0, got {o.truth_max_age_s!r}")
 
 
 async def run_shim(
