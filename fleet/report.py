@@ -1,7 +1,9 @@
 """``fleet report DIR``: metrics, plots and a one-page report of a ``fleet run`` directory.
 
 Inputs (see docs/interfaces.md): ``DIR/scenario.yaml`` (the scenario as flown), and per
-controller ``DIR/<ctrl>/truth.npz`` (the shim's ground truth), ``DIR/<ctrl>/companion-<id>.npz``
+controller ``DIR/<ctrl>/truth.npz`` (the shim's ground truth; without it, the records of shim
+partitions ``truth.<ids>.npz``, merged by ``sitl_shim.record.merge_partitions``),
+``DIR/<ctrl>/companion-<id>.npz``
 (flight records) and ``DIR/<ctrl>/run.json`` (the launcher's outcome, with ``t0_s``).
 
 Formation time is shim time minus ``t0_s`` (from run.json, else from the companions' records);
@@ -41,6 +43,7 @@ from fleet.outcome import FlightStatus, flight_status, flown_window
 from formation.errors import ConfigError
 from formation.scenario import Scenario, load_scenario
 from formation.schema import GustDisturbance, SinusoidDisturbance, StepDisturbance
+from sitl_shim.record import merge_partitions, partition_records
 
 FloatArray = NDArray[np.float64]
 CONTROLLERS = ("sta", "pd")
@@ -100,6 +103,22 @@ def _need(d: dict[str, Any], key: str, path: Path, ndim: int) -> np.ndarray:
     return a
 
 
+def has_truth(run_dir: Path) -> bool:
+    """``truth.npz``, or the records of shim partitions (``truth.<ids>.npz``)."""
+    return (run_dir / "truth.npz").exists() or bool(partition_records(run_dir))
+
+
+def _load_truth(run_dir: Path) -> tuple[dict[str, Any], Path]:
+    tp = run_dir / "truth.npz"
+    parts = [] if tp.exists() else partition_records(run_dir)
+    if not parts:
+        return _load_npz(tp), tp
+    try:
+        return merge_partitions([_load_npz(p) for p in parts]), parts[0]
+    except ValueError as exc:
+        raise ReportError(", ".join(str(p) for p in parts), str(exc)) from None
+
+
 Record = tuple[dict[str, Any], dict[str, Any]]  # (arrays, meta)
 
 
@@ -155,8 +174,7 @@ def load_stack_run(
 ) -> StackRun:
     """Read one controller's directory and compute its summary (the ``fleet lab`` metrics) over
     the metric window as flown (clipped when the flight stopped early)."""
-    tp = run_dir / "truth.npz"
-    truth = _load_npz(tp)
+    truth, tp = _load_truth(run_dir)
     t_abs = _need(truth, "t_s", tp, 1).astype(float)
     ids = [int(i) for i in _need(truth, "ids", tp, 1)]
     pos_all = _need(truth, "pos_enu_m", tp, 3).astype(float)
@@ -383,7 +401,7 @@ def build_report(run_dir: str | Path, lab: bool = True, plots: bool = True) -> d
     requested = [float(w) for w in sc.metric_window_s]
     for kind in CONTROLLERS:
         d = root / kind
-        if not (d / "truth.npz").exists():
+        if not has_truth(d):
             continue
         dur = _run_duration(d) or sc.duration_s
         try:

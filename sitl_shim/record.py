@@ -144,3 +144,68 @@ def read_npz(path: str | Path) -> dict[str, Any]:
         out: dict[str, Any] = {k: z[k] for k in z.files}
     out["meta"] = json.loads(str(out["meta_json"]))
     return out
+
+
+def partition_records(directory: str | Path, name: str = "truth.npz") -> list[Path]:
+    """The records partitions wrote for ``directory/name`` (``truth.<ids>.npz``, sorted)."""
+    p = Path(directory) / name
+    stem, suffix = p.stem, p.suffix
+    return sorted(x for x in p.parent.glob(f"{stem}.*{suffix}") if x.name != p.name)
+
+
+def merge_partitions(records: Sequence[Mapping[str, Any]]) -> dict[str, NDArray[Any]]:
+    """The records of several shim partitions (``read_npz`` dicts, ``sitl-shim --vehicles``) as
+    one record of all their vehicles (sorted by id), on the fleet clock they share.
+
+    Partitions are separate processes: their rows are taken at nearby but different UTC times
+    (``t_fleet_s``). The merged rows are the first record's, within the span every record
+    covers; the other records' vectors are interpolated linearly to those times (per vehicle
+    and axis), their ``custom_mode``/``armed`` held from the row before. In the merged record
+    ``t_s`` and ``t_fleet_s`` are both the fleet clock (each partition's sim clock is its own),
+    and ``meta_json`` holds the first record's meta plus ``partitions`` (each one's meta)."""
+    if not records:
+        raise ValueError("records: nothing to merge")
+    for n, r in enumerate(records):
+        if "t_fleet_s" not in r:
+            raise ValueError(
+                f"records[{n}]: no t_fleet_s: only partitions on the UTC clock can be merged"
+            )
+    ids = [int(i) for r in records for i in np.asarray(r["ids"])]
+    dup = sorted({i for i in ids if ids.count(i) > 1})
+    if dup:
+        raise ValueError(f"records: vehicles {dup} are in more than one record")
+    ts = [np.asarray(r["t_fleet_s"], dtype=np.float64) for r in records]
+    lo = max(float(t.min()) for t in ts if t.size) if all(t.size for t in ts) else 0.0
+    hi = min(float(t.max()) for t in ts if t.size) if all(t.size for t in ts) else -1.0
+    grid = ts[0][(ts[0] >= lo) & (ts[0] <= hi)]
+    cols: dict[str, list[NDArray[Any]]] = {k: [] for k in (*VEC_FIELDS, "custom_mode", "armed")}
+    for r, t in zip(records, ts, strict=True):
+        order = np.argsort(t, kind="stable")
+        t = t[order]
+        prev = np.clip(np.searchsorted(t, grid, side="right") - 1, 0, max(len(t) - 1, 0))
+        for k in VEC_FIELDS:
+            v = np.asarray(r[k], dtype=np.float64)[order]
+            out = np.empty((len(grid), v.shape[1], 3))
+            for j in range(v.shape[1]):
+                for a in range(3):
+                    out[:, j, a] = np.interp(grid, t, v[:, j, a]) if len(t) else np.nan
+            cols[k].append(out)
+        for k in ("custom_mode", "armed"):
+            cols[k].append(np.asarray(r[k])[order][prev])
+    perm = np.argsort(ids, kind="stable")
+    meta = json.loads(str(records[0]["meta_json"])) if "meta_json" in records[0] else {}
+    meta["partitions"] = [
+        json.loads(str(r["meta_json"])) if "meta_json" in r else {} for r in records
+    ]
+    meta.pop("partition", None)
+    merged: dict[str, NDArray[Any]] = {
+        "t_s": grid.copy(),
+        "ids": np.asarray(ids, dtype=np.int64)[perm],
+        "t_fleet_s": grid.copy(),
+    }
+    for k, parts in cols.items():
+        merged[k] = np.concatenate(parts, axis=1)[:, perm]
+    merged["custom_mode"] = merged["custom_mode"].astype(np.uint32)
+    merged["armed"] = merged["armed"].astype(bool)
+    merged["meta_json"] = np.asarray(json.dumps(meta, sort_keys=True))
+    return merged

@@ -234,3 +234,53 @@ async def test_two_partitions_measure_bearings_across(mosquitto: tuple[str, int]
     mine = [s for s in statuses if s.get("partition") == "1-2"]
     assert mine and set(mine[-1]["vehicles"]) == {"1", "2"}
     assert mine[-1]["remote"]["stale"] + mine[-1]["remote"]["missing"] > 0
+
+
+# -- records ---------------------------------------------------------------------------------
+
+
+class _State:
+    def __init__(self, pos: tuple[float, float, float], mode: int = 0) -> None:
+        self.pos_enu_m = pos
+        self.vel_enu_m_s = (1.0, 0.0, 0.0)
+        self.acc_enu_m_s2 = self.cmd_accel_enu_m_s2 = (0.0, 0.0, 0.0)
+        self.cmd_vel_enu_m_s = self.dist_enu_m_s2 = (0.0, 0.0, 0.0)
+        self.custom_mode = mode
+        self.armed = True
+
+
+def test_partition_records_merge_on_the_fleet_clock(tmp_path: Path) -> None:
+    """Two partitions' rows 5 ms apart on UTC: the merged record has both vehicles on the first
+    one's rows, the second's positions interpolated, modes held; fleet report reads it."""
+    from fleet.report import _load_truth, has_truth
+    from sitl_shim.record import GroundTruth, merge_partitions, read_npz, write_npz_atomic
+
+    a = GroundTruth((3, 1), {"partition": "1,3"})
+    b = GroundTruth((2,), {"partition": "2"})
+    for k in range(5):
+        t = 1000.0 + 0.02 * k
+        a.append(0.02 * k, [_State((t, 0, 0)), _State((-t, 0, 0))], t)  # x = fleet time
+        b.append(7.0 + 0.02 * k, [_State((2 * (t + 0.005), 0, 0), mode=k)], t + 0.005)
+    m = merge_partitions([a.arrays(), b.arrays()])
+    assert m["ids"].tolist() == [1, 2, 3]
+    tf = m["t_fleet_s"]
+    np.testing.assert_allclose(tf, 1000.0 + 0.02 * np.arange(1, 5))  # within b's span
+    np.testing.assert_allclose(m["t_s"], tf)
+    np.testing.assert_allclose(m["pos_enu_m"][:, 0, 0], -tf)
+    np.testing.assert_allclose(m["pos_enu_m"][:, 1, 0], 2 * tf, atol=1e-9)  # interpolated
+    np.testing.assert_allclose(m["pos_enu_m"][:, 2, 0], tf)
+    assert m["custom_mode"][:, 1].tolist() == [0, 1, 2, 3]  # held from the row before
+    assert [p["partition"] for p in json.loads(str(m["meta_json"]))["partitions"]] == ["1,3", "2"]
+    with pytest.raises(ValueError, match="more than one record"):
+        merge_partitions([a.arrays(), a.arrays()])
+    no_fleet = GroundTruth((4,))
+    no_fleet.append(0.0, [_State((0, 0, 0))])
+    with pytest.raises(ValueError, match="only partitions on the UTC clock"):
+        merge_partitions([a.arrays(), no_fleet.arrays()])
+    # as fleet report finds them: truth.<ids>.npz beside a missing truth.npz
+    write_npz_atomic(tmp_path / "truth.1,3.npz", a.arrays())
+    write_npz_atomic(tmp_path / "truth.2.npz", b.arrays())
+    assert has_truth(tmp_path)
+    got, _ = _load_truth(tmp_path)
+    np.testing.assert_allclose(got["pos_enu_m"], m["pos_enu_m"])
+    assert read_npz(tmp_path / "truth.2.npz")["ids"].tolist() == [2]
