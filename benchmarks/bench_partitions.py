@@ -25,6 +25,7 @@ import argparse
 import json
 import os
 import platform
+import signal
 import subprocess
 import sys
 import tempfile
@@ -133,7 +134,9 @@ def machine_busy() -> tuple[float, float]:
     return float(sum(v)), float(idle)
 
 
-def one_run(scenario: Path, measure_s: float, warmup_s: float) -> dict[str, Any]:
+def one_run(
+    scenario: Path, measure_s: float, warmup_s: float, truth_max_age_s: float
+) -> dict[str, Any]:
     binary = mosquitto_binary()
     if binary is None:
         raise SystemExit("mosquitto is not installed")
@@ -161,6 +164,8 @@ def one_run(scenario: Path, measure_s: float, warmup_s: float) -> dict[str, Any]
                         p,
                         "--base-port",
                         str(base),
+                        "--truth-max-age",
+                        str(truth_max_age_s),
                     ],
                     cwd=ROOT,
                     stdout=subprocess.DEVNULL,
@@ -204,7 +209,11 @@ def one_run(scenario: Path, measure_s: float, warmup_s: float) -> dict[str, Any]
             for f in logs.values():
                 f.close()
     wall = t1 - t0
-    out: dict[str, Any] = {"measure_wall_s": round(wall, 2), "partitions": {}}
+    out: dict[str, Any] = {
+        "measure_wall_s": round(wall, 2),
+        "truth_max_age_s": truth_max_age_s,
+        "partitions": {},
+    }
     for p in parts:
         st = [(t, d) for t, d in status[p] if t0 <= t <= t1]
         (_, a), (_, b) = st[0], st[-1]
@@ -245,7 +254,17 @@ def main() -> int:
     ap.add_argument("--warmup", type=float, default=5.0, metavar="S")
     ap.add_argument("--dynamics", default="ideal", choices=("ideal", "quadrotor", "px4_sih"))
     ap.add_argument("--out", type=Path, default=RESULTS)
+    ap.add_argument(
+        "--truth-max-age",
+        type=float,
+        action="append",
+        metavar="S",
+        help="sitl-shim --truth-max-age of the runs (repeatable: each value is run --repeat "
+        "times; default 0.1, the shim's default)",
+    )
     args = ap.parse_args()
+    # SIGTERM: stop the partitions and the broker (the finally blocks), not orphan them
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     if args.quick:
         args.repeat, args.measure, args.warmup = 1, 10.0, 3.0
     with tempfile.TemporaryDirectory(prefix="bench-part-world-") as tmp:
@@ -255,10 +274,11 @@ def main() -> int:
         rep = check_formation_report(sc)
         cross = sum(1 for i, j in sc.edges if (i <= 60) != (j <= 60))
         runs = []
-        for _ in range(args.repeat):
-            r = one_run(scenario, args.measure, args.warmup)
-            print(json.dumps(r), flush=True)
-            runs.append(r)
+        for age in args.truth_max_age or [0.1]:
+            for _ in range(args.repeat):
+                r = one_run(scenario, args.measure, args.warmup, age)
+                print(json.dumps(r), flush=True)
+                runs.append(r)
     res = {
         "machine": {
             "cpus": os.cpu_count(),

@@ -284,3 +284,40 @@ def test_partition_records_merge_on_the_fleet_clock(tmp_path: Path) -> None:
     got, _ = _load_truth(tmp_path)
     np.testing.assert_allclose(got["pos_enu_m"], m["pos_enu_m"])
     assert read_npz(tmp_path / "truth.2.npz")["ids"].tolist() == [2]
+
+
+def test_the_launcher_merges_two_partitions_statuses() -> None:
+    """fleet's LaunchCore sees every vehicle when two partitions publish shim/status."""
+    from fleet.launch_core import LaunchCore, Timeouts
+    from formation.scenario import load_scenario
+
+    sc = load_scenario(PAPER.parent / "small5.yaml")
+    core = LaunchCore(sc, 10.0, Timeouts(), now_s=0.0)
+    pos = sc.desired_positions()
+    for part in ((1, 2), (3, 4, 5)):
+        assert core.e_m_now() is None  # not every vehicle known yet
+        veh = {str(i): {"mode": "HOLD", "armed": True, "pos": list(pos[i - 1])} for i in part}
+        doc = {"v": 1, "t_s": 1.7e9, "partition": label_of(part), "vehicles": veh}
+        core.on_message(f"swarm/{sc.fleet}/shim/status", json.dumps(doc).encode(), 1.0)
+    assert set(core.shim_pos) == {1, 2, 3, 4, 5}
+    assert core.e_m_now() == pytest.approx(0.0, abs=1e-6)
+
+
+def test_partitioned_sensors_draw_the_bearings_one_shim_draws() -> None:
+    """Each vehicle's noise stream is its own (seed, id): split over two partitions, with every
+    remote neighbour known, the frames are the whole fleet's, bit for bit."""
+    from sitl_shim.sensors import BearingSensors
+
+    world = small_world(6, ("sensors.noise_deg=0.5", "sensors.dropout=0.2"))
+    graph = {i: world.neighbours(i) for i in world.ids}
+    rng = np.random.default_rng(3)
+    pos = [{i: rng.uniform(-5, 5, 3) for i in world.ids} for _ in range(20)]
+    whole = BearingSensors(world.sensors, graph, seed=world.seed)
+    parts = [
+        BearingSensors(world.sensors, {i: graph[i] for i in ids}, seed=world.seed)
+        for ids in ((1, 2, 3), (4, 5, 6))
+    ]
+    for k, p in enumerate(pos):
+        want = {f.id: f.bearings for f in whole.measure(20 * k, p)}
+        got = {f.id: f.bearings for s in parts for f in s.measure(20 * k, p)}
+        assert got == want
