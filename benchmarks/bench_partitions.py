@@ -116,7 +116,7 @@ class Listener:
         else:
             doc = json.loads(m.payload)
             with self.lock:
-                self.status.setdefault(str(doc.get("partition")), []).append((now, doc))
+                self.status.setdefault(str(doc.get("partition", "all")), []).append((now, doc))
 
     def close(self) -> None:
         self.c.loop_stop()
@@ -135,8 +135,13 @@ def machine_busy() -> tuple[float, float]:
 
 
 def one_run(
-    scenario: Path, measure_s: float, warmup_s: float, truth_max_age_s: float
+    scenario: Path,
+    measure_s: float,
+    warmup_s: float,
+    truth_max_age_s: float,
+    parts: tuple[str, ...] = ("1-60", "61-120"),
 ) -> dict[str, Any]:
+    """One measurement; ``parts`` ("all": one process with every vehicle, the baseline)."""
     binary = mosquitto_binary()
     if binary is None:
         raise SystemExit("mosquitto is not installed")
@@ -145,7 +150,6 @@ def one_run(
         port = broker.address.port
         base = free_udp_base_port(120)
         lis = Listener(port)
-        parts = ("1-60", "61-120")
         procs: dict[str, subprocess.Popen[bytes]] = {}
         logs = {p: open(Path(tmp) / f"shim-{p}.log", "wb") for p in parts}  # noqa: SIM115
         try:
@@ -160,8 +164,7 @@ def one_run(
                         f"mqtt://127.0.0.1:{port}",
                         "--clock",
                         "utc",
-                        "--vehicles",
-                        p,
+                        *([] if p == "all" else ["--vehicles", p]),
                         "--base-port",
                         str(base),
                         "--truth-max-age",
@@ -215,15 +218,21 @@ def one_run(
         "partitions": {},
     }
     for p in parts:
-        st = [(t, d) for t, d in status[p] if t0 <= t <= t1]
-        (_, a), (_, b) = st[0], st[-1]
-        rtf = (b["sim_t_s"] - a["sim_t_s"]) / (b["t_s"] - a["t_s"])
-        ra, rb = a["remote"], b["remote"]
+        # the last status before the window and the last in it (2 Hz of sim time: few of them
+        # when the sim runs far below real time)
+        before = [d for t, d in status[p] if t <= t0] or [status[p][0][1]]
+        st = [d for t, d in status[p] if t0 < t <= t1]
+        a, b = before[-1], (st or before)[-1]
         dt = b["t_s"] - a["t_s"]
+        rtf = (b["sim_t_s"] - a["sim_t_s"]) / dt if dt > 0 else None
+        zero = {"bearings": 0, "missing": 0, "stale": 0}
+        ra, rb = a.get("remote", zero), b.get("remote", zero)
+        dt = max(dt, 1e-9)
         tr = [x for x in truth.get(p, []) if t0 <= x[0] <= t1]
         out["partitions"][p] = {
             "vehicles": len(b["vehicles"]),
-            "realtime_factor": round(rtf, 3),
+            "realtime_factor": None if rtf is None else round(rtf, 3),
+            "status_span_s": round(dt, 2),
             "truth_msgs_per_s": round(len(tr) / wall, 1),
             "truth_payload_B_per_msg": round(float(np.mean([x[1] for x in tr])), 1) if tr else None,
             "truth_payload_B_per_s": round(sum(x[1] for x in tr) / wall),
@@ -232,9 +241,9 @@ def one_run(
             "left_out_missing_per_s": round((rb["missing"] - ra["missing"]) / dt, 2),
             "left_out_stale_per_s": round((rb["stale"] - ra["stale"]) / dt, 2),
             "remote_truth_age_ms": {
-                "p50": rb["age_ms_p50"],
-                "p99": rb["age_ms_p99"],
-                "max": rb["age_ms_max"],
+                "p50": rb.get("age_ms_p50"),
+                "p99": rb.get("age_ms_p99"),
+                "max": rb.get("age_ms_max"),
             },  # over the partition's last 20,000 uses, warm-up included
             "cpu_core_fraction": round((c1[p] - c0[p]) / wall, 3),
             "mqtt_dropped": b.get("mqtt_dropped"),
@@ -252,6 +261,9 @@ def main() -> int:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--measure", type=float, default=30.0, metavar="S")
     ap.add_argument("--warmup", type=float, default=5.0, metavar="S")
+    ap.add_argument(
+        "--baseline", action="store_true", help="also run all 120 in one process, --repeat times"
+    )
     ap.add_argument("--dynamics", default="ideal", choices=("ideal", "quadrotor", "px4_sih"))
     ap.add_argument("--out", type=Path, default=RESULTS)
     ap.add_argument(
@@ -279,6 +291,11 @@ def main() -> int:
                 r = one_run(scenario, args.measure, args.warmup, age)
                 print(json.dumps(r), flush=True)
                 runs.append(r)
+        baseline = []
+        for _ in range(args.repeat if args.baseline else 0):
+            r = one_run(scenario, args.measure, args.warmup, 0.1, ("all",))
+            print(json.dumps(r), flush=True)
+            baseline.append(r)
     res = {
         "machine": {
             "cpus": os.cpu_count(),
@@ -298,6 +315,7 @@ def main() -> int:
             "--broker mqtt://127.0.0.1:P --base-port B",
         },
         "runs": runs,
+        "one_process_120": baseline,  # the same world in one sitl-shim (no --vehicles)
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(res, indent=2) + "\n")

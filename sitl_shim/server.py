@@ -10,6 +10,10 @@ Per sim tick (1 ms): bearing frames are measured at ``rates.sensing_hz`` (and th
 a row), frames whose latency has elapsed are published, ``shim/status`` at ~2 Hz, then every
 vehicle steps its physics and emits its due telemetry. In lockstep the loop holds after
 publishing a frame until every armed OFFBOARD vehicle has answered it (``clock.SimClock``).
+
+A partition (``ShimOptions.vehicles``, ``sitl-shim --vehicles``) runs only its own agents; at
+each frame it publishes its boundary vehicles' truth and measures with the other partitions'
+truth, which arrives on the same MQTT connection (``sitl_shim.partition``).
 """
 
 from __future__ import annotations
