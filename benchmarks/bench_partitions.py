@@ -264,6 +264,9 @@ def main() -> int:
     ap.add_argument(
         "--baseline", action="store_true", help="also run all 120 in one process, --repeat times"
     )
+    ap.add_argument(
+        "--gap", type=float, default=0.0, metavar="S", help="wall seconds between repeats"
+    )
     ap.add_argument("--dynamics", default="ideal", choices=("ideal", "quadrotor", "px4_sih"))
     ap.add_argument("--out", type=Path, default=RESULTS)
     ap.add_argument(
@@ -286,16 +289,18 @@ def main() -> int:
         rep = check_formation_report(sc)
         cross = sum(1 for i, j in sc.edges if (i <= 60) != (j <= 60))
         runs = []
-        for age in args.truth_max_age or [0.1]:
-            for _ in range(args.repeat):
+        baseline = []
+        for k in range(args.repeat):  # the baseline right after each run: the same load
+            if k and args.gap > 0:
+                time.sleep(args.gap)
+            for age in args.truth_max_age or [0.1]:
                 r = one_run(scenario, args.measure, args.warmup, age)
                 print(json.dumps(r), flush=True)
                 runs.append(r)
-        baseline = []
-        for _ in range(args.repeat if args.baseline else 0):
-            r = one_run(scenario, args.measure, args.warmup, 0.1, ("all",))
-            print(json.dumps(r), flush=True)
-            baseline.append(r)
+            if args.baseline:
+                r = one_run(scenario, args.measure, args.warmup, 0.1, ("all",))
+                print(json.dumps(r), flush=True)
+                baseline.append(r)
     res = {
         "machine": {
             "cpus": os.cpu_count(),

@@ -28,9 +28,11 @@ from sitl_shim.partition import (
 )
 from sitl_shim.sensors import decode_frame
 from sitl_shim.server import Shim, ShimOptions
+from tests.helpers import until
 from tests.shim_support import PAPER, free_udp_base_port, running_shim, small_world
 
 IDS = tuple(range(1, 11))
+MAX_AGE_S = 1.0
 
 
 # -- --vehicles --------------------------------------------------------------------------------
@@ -183,13 +185,27 @@ async def test_two_partitions_measure_bearings_across(mosquitto: tuple[str, int]
     base = free_udp_base_port(4)
 
     def opts(ids: tuple[int, ...]) -> ShimOptions:
+        # hovering vehicles: a remote truth 1 s old is still exact (and a loaded CI machine can
+        # hold one event loop with two shims for more than the default 0.1 s)
         return ShimOptions(
-            broker_host=host, broker_port=port, base_port=base, clock="utc", vehicles=ids
+            broker_host=host,
+            broker_port=port,
+            base_port=base,
+            clock="utc",
+            vehicles=ids,
+            truth_max_age_s=MAX_AGE_S,
         )
 
     col = await asyncio.to_thread(Collector, host, port, "swarm/tpart1/#")
     try:
         async with running_shim(world, opts((1, 2))) as a:
+            # B not started yet: 1 measures 2 only, and 3 and 4 are counted as missing
+            await col.until(lambda m: sum(t.endswith("/1/bearings") for t, _ in m) >= 10, 5.0)
+            alone = [decode_frame(p) for t, p in col.msgs if t.endswith("/1/bearings")]
+            assert len(alone) >= 10 and all(set(f.bearings) == {2} for f in alone)
+            assert a.remote is not None and a.remote.stats.missing >= 2 * 10
+            assert a.remote.stats.stale == 0 and a.remote.stats.bearings == 0
+            col.msgs.clear()
             async with running_shim(world, opts((3, 4))) as b:
 
                 def with_remote(msgs: list[tuple[str, bytes]]) -> bool:
@@ -204,13 +220,19 @@ async def test_two_partitions_measure_bearings_across(mosquitto: tuple[str, int]
                 }
                 assert b.remote is not None and b.remote.stats.bearings > 0  # B sees A too
             msgs = list(col.msgs)
-            assert a.remote is not None
-            before = a.remote.stats.missing + a.remote.stats.stale
+            # B gone: once its last truth is MAX_AGE_S old, 3 and 4 are left out and counted
+            rs = a.remote.stats
+            stale0 = rs.stale
+            await until(lambda: rs.stale - stale0 >= 2 * 10, 10.0 + MAX_AGE_S, "stale truth")
             col.msgs.clear()
-            n0 = a.remote.stats.bearings
-            await col.until(lambda m: sum(1 for t, _ in m if t.endswith("/1/bearings")) >= 20, 5.0)
+            n0 = rs.bearings
+
+            def later(m: list[tuple[str, bytes]]) -> bool:
+                n = sum(1 for t, _ in m if t.endswith("/1/bearings"))
+                return n >= 10 and any(b'"partition":"1-2"' in p for _, p in m)
+
+            await col.until(later, 10.0)
             after_stop = [decode_frame(p) for t, p in col.msgs if t.endswith("/1/bearings")]
-            left_out = a.remote.stats.missing + a.remote.stats.stale - before
             statuses = [json.loads(p) for t, p in col.msgs if t.endswith("/shim/status")]
     finally:
         col.close()
@@ -227,10 +249,9 @@ async def test_two_partitions_measure_bearings_across(mosquitto: tuple[str, int]
     # truth topics: one per partition, only the vehicles the other side measures
     truth_topics = {t for t, _ in msgs if "/shim/truth/" in t}
     assert truth_topics == {"swarm/tpart1/shim/truth/1-2", "swarm/tpart1/shim/truth/3-4"}
-    # B gone: 1's frames keep 2, lose 3 and 4, and each left-out bearing is counted
-    late = after_stop[-10:]
-    assert len(late) == 10 and all(set(f.bearings) == {2} for f in late)
-    assert left_out >= 2 * 10 and a.remote.stats.bearings - n0 < 2 * len(after_stop)
+    # B gone: 1's frames keep 2 and lose 3 and 4 (no bearing from a guessed position)
+    assert len(after_stop) >= 10 and all(set(f.bearings) == {2} for f in after_stop)
+    assert rs.bearings == n0
     mine = [s for s in statuses if s.get("partition") == "1-2"]
     assert mine and set(mine[-1]["vehicles"]) == {"1", "2"}
     assert mine[-1]["remote"]["stale"] + mine[-1]["remote"]["missing"] > 0
