@@ -13,7 +13,7 @@ publishing a frame until every armed OFFBOARD vehicle has answered it (``clock.S
 
 A partition (``ShimOptions.vehicles``, ``sitl-shim --vehicles``) runs only its own agents; at
 each frame it publishes its boundary vehicles' truth and measures with the other partitions'
-truth, which arrives on the same MQTT connection (``sitl_shim.partition``).
+truth, read by a client of its own (``sitl_shim.partition``, ``sitl_shim.truth_feed``).
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ import contextlib
 import json
 import logging
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
@@ -42,6 +42,7 @@ from sitl_shim.partition import Partition, RemoteTruth, TruthMessage, boundary, 
 from sitl_shim.record import GroundTruth, write_npz_atomic
 from sitl_shim.sensors import BearingSensors, encode_frame
 from sitl_shim.signing import SignatureCheck
+from sitl_shim.truth_feed import TruthFeed
 from sitl_shim.udp import MavlinkCodec, MavlinkUdpEndpoint
 
 log = logging.getLogger("sitl_shim")
@@ -159,12 +160,8 @@ class MqttPublisher:
         identifier: str,
         max_queue: int = 10000,
         spec: BrokerSpec | None = None,
-        subscriptions: Sequence[str] = (),
-        on_message: Callable[[str, bytes], None] | None = None,
     ) -> None:
         self.spec = spec or BrokerSpec(host, port)
-        self.subscriptions = tuple(subscriptions)  # QoS 0, renewed on every connection
-        self.on_message = on_message
         self.host = self.spec.host
         self.port = self.spec.port
         self.identifier = identifier
@@ -194,7 +191,6 @@ class MqttPublisher:
     async def run(self) -> None:
         """Connect, publish, reconnect; runs until cancelled."""
         backoff_s = 0.1
-        reader: asyncio.Task[None] | None = None  # the subscriptions' reader, per connection
         while True:
             try:
                 async with aiomqtt.Client(
@@ -209,7 +205,6 @@ class MqttPublisher:
                     self.stats["connects"] += 1
                     backoff_s = 0.1
                     log.info("MQTT connected to %s", self.spec.describe())
-                    reader = await self._subscribe(client)
                     while True:
                         batch = [await self._q.get()]
                         while not self._q.empty():
@@ -239,25 +234,8 @@ class MqttPublisher:
             finally:
                 self.connected = False
                 self._drop_queued()
-                if reader is not None:
-                    reader.cancel()
-                    reader = None
             await asyncio.sleep(backoff_s)
             backoff_s = min(2.0, backoff_s * 2)
-
-    async def _subscribe(self, client: aiomqtt.Client) -> asyncio.Task[None] | None:
-        if not self.subscriptions:
-            return None
-        for topic in self.subscriptions:
-            await client.subscribe(topic, qos=0)
-        return asyncio.create_task(self._read(client), name="sitl-shim-mqtt-read")
-
-    async def _read(self, client: aiomqtt.Client) -> None:
-        """Hand every received message to ``on_message`` (in the event loop)."""
-        async for m in client.messages:
-            if self.on_message is not None:
-                p = m.payload
-                self.on_message(str(m.topic), bytes(p) if isinstance(p, bytes | bytearray) else b"")
 
 
 class Shim:
@@ -318,14 +296,8 @@ class Shim:
         self.endpoints: dict[int, MavlinkUdpEndpoint] = {}
         # one client id per partition: MQTT hands a reused id's session to the newcomer
         ident = f"sitl-shim-{world.fleet}" + ("" if p is None else f"-{p.label}")
-        self.mqtt = MqttPublisher(
-            o.broker_host,
-            o.broker_port,
-            ident,
-            spec=o.broker,
-            subscriptions=() if p is None else (f"swarm/{world.fleet}/shim/truth/+",),
-            on_message=None if self.remote is None else self._on_truth,
-        )
+        self.mqtt = MqttPublisher(o.broker_host, o.broker_port, ident, spec=o.broker)
+        self.truth_feed: TruthFeed | None = None  # a partition's reader (started by run)
         self.ready = asyncio.Event()
         self._wake = asyncio.Event()
         self._frame_index = 0
@@ -385,6 +357,15 @@ class Shim:
                 self.endpoints[a.id].follow_peer = o.follow_peer
             if o.mqtt:
                 mqtt_task = asyncio.create_task(self.mqtt.run(), name="sitl-shim-mqtt")
+                if self.remote is not None:
+                    self.truth_feed = TruthFeed(
+                        self.mqtt.spec,
+                        f"{self.mqtt.identifier}-truth",
+                        f"swarm/{self.world.fleet}/shim/truth/+",
+                        self._on_truth,
+                        asyncio.get_running_loop(),
+                    )
+                    self.truth_feed.start()
             self.clock.reanchor(time.monotonic())
             self.ready.set()
             log.info(
@@ -407,6 +388,8 @@ class Shim:
             self._write_record()
             for ep in self.endpoints.values():
                 ep.close()
+            if self.truth_feed is not None:
+                await asyncio.to_thread(self.truth_feed.stop)
             if mqtt_task is not None:
                 # give queued frames a moment to leave, then stop
                 deadline = time.monotonic() + 0.5
