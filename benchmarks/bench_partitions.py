@@ -174,7 +174,7 @@ def one_run(
                     stdout=subprocess.DEVNULL,
                     stderr=logs[p],
                 )
-            deadline = time.time() + 60.0
+            deadline = time.time() + 180.0
             while time.time() < deadline:
                 with lis.lock:
                     if all(lis.status.get(p) for p in parts):
@@ -184,7 +184,7 @@ def one_run(
                         raise RuntimeError(f"partition {p} exited: {pr.returncode}")
                 time.sleep(0.2)
             else:
-                raise TimeoutError("partitions did not report within 60 s")
+                raise TimeoutError("partitions did not report within 180 s")
             time.sleep(warmup_s)
             pids = {**{p: pr.pid for p, pr in procs.items()}, "mosquitto": broker.proc.pid}
             c0 = {k: cpu_s(pid) for k, pid in pids.items()}
