@@ -52,6 +52,7 @@ def acl_text(fleet: str, ids: Sequence[int]) -> str:
         f"user {SHIM_USER}",
         f"topic write {f}/+/bearings",
         f"topic write {f}/shim/status",
+        f"topic readwrite {f}/shim/truth/#",  # shim partitions (sitl-shim --vehicles)
     ]
     for k in ids:
         out += [
