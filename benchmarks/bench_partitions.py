@@ -213,6 +213,7 @@ def one_run(
                 f.close()
     wall = t1 - t0
     out: dict[str, Any] = {
+        "utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(t0)),
         "measure_wall_s": round(wall, 2),
         "truth_max_age_s": truth_max_age_s,
         "partitions": {},
@@ -270,6 +271,9 @@ def main() -> int:
     ap.add_argument("--dynamics", default="ideal", choices=("ideal", "quadrotor", "px4_sih"))
     ap.add_argument("--out", type=Path, default=RESULTS)
     ap.add_argument(
+        "--append", action="store_true", help="keep the runs already in --out (a later session)"
+    )
+    ap.add_argument(
         "--truth-max-age",
         type=float,
         action="append",
@@ -322,6 +326,10 @@ def main() -> int:
         "runs": runs,
         "one_process_120": baseline,  # the same world in one sitl-shim (no --vehicles)
     }
+    if args.append and args.out.exists():
+        old = json.loads(args.out.read_text())
+        res["runs"] = [*old.get("runs", []), *runs]
+        res["one_process_120"] = [*old.get("one_process_120", []), *baseline]
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(res, indent=2) + "\n")
     print(f"wrote {args.out}")
