@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from companion.config import CompanionConfig
-from companion.core import CompanionCore, Outbox
+from companion.core import CompanionCore, Outbox, Publication
 from companion.mavlink_codec import MavlinkSigning
 from companion.signing import TimestampFile
 from companion.transport import LinkError, MavlinkStream, open_stream
@@ -61,7 +61,7 @@ class CompanionApp:
         self.utc = utc
         core.fleet_offset_s = utc() - clock()
         self._reopen = reopen
-        self._mqtt_q: asyncio.Queue[tuple[str, bytes, bool]] = asyncio.Queue(2000)
+        self._mqtt_q: asyncio.Queue[Publication] = asyncio.Queue(2000)
         self.mqtt_connected = asyncio.Event()
         self.mqtt_dropped = 0
         self.mqtt_connects = 0
@@ -248,9 +248,17 @@ class CompanionApp:
                     self.latencies_ms.append(ms)
 
     async def _publisher(self, client: Any) -> None:
+        import aiomqtt
+
         while True:
-            topic, payload, retain = await self._mqtt_q.get()
-            await client.publish(topic, payload, qos=1 if retain else 0, retain=retain)
+            p = await self._mqtt_q.get()
+            try:
+                # QoS 1 (status, acks) waits for the broker's PUBACK, bounded by the client's
+                # timeout; a broken connection also ends _receive, which reconnects
+                await client.publish(p.topic, p.payload, qos=p.qos, retain=p.retain)
+            except aiomqtt.MqttError as exc:
+                self.mqtt_dropped += 1
+                log.warning("MQTT publish to %s failed: %s", p.topic, exc)
 
     # -- lifecycle -------------------------------------------------------------------------
     def request_stop(self, reason: str = "signal") -> None:
@@ -330,8 +338,8 @@ class CompanionApp:
         await self._dispatch(
             Outbox(
                 mqtt=[
-                    (core.topics.status, core.status_payload(), True),
-                    (core.topics.status, core.offline_payload(), True),
+                    Publication(core.topics.status, core.status_payload(), True, 1),
+                    Publication(core.topics.status, core.offline_payload(), True, 1),
                 ]
             )
         )

@@ -30,7 +30,7 @@ import math
 from collections import deque
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -100,14 +100,24 @@ ZERO3 = np.zeros(3)
 REBOOT_JUMP_MS = 1000  # time_boot_ms this far backwards: the autopilot restarted
 
 
+class Publication(NamedTuple):
+    """One MQTT message to publish. QoS 1 for what must arrive (status, command acks: the
+    ground station acts on them), QoS 0 for what the next one replaces (telemetry)."""
+
+    topic: str
+    payload: bytes
+    retain: bool = False
+    qos: int = 0
+
+
 @dataclass
 class Outbox:
-    """What the shell must send: MAVLink bytes, MQTT (topic, payload, retain), an exit.
+    """What the shell must send: MAVLink bytes, MQTT ``Publication``s, an exit.
     ``autopilot``: our autopilot (system and component) spoke in the bytes just received, so
     the shell may take their sender as the autopilot's address."""
 
     mavlink: list[bytes] = field(default_factory=list)
-    mqtt: list[tuple[str, bytes, bool]] = field(default_factory=list)
+    mqtt: list[Publication] = field(default_factory=list)
     exit: Exit | None = None
     setpoint: bool = False  # a setpoint is among the MAVLink bytes
     autopilot: bool = False
@@ -340,13 +350,8 @@ class CompanionCore:
                 log.info("requesting land")
                 out.mavlink.append(c.land())
             elif isinstance(a, Ack):
-                out.mqtt.append(
-                    (
-                        self.topics.ack,
-                        encode_ack(a.cmd_id, self.cfg.agent_id, a.ok, a.detail),
-                        False,
-                    )
-                )
+                ack = encode_ack(a.cmd_id, self.cfg.agent_id, a.ok, a.detail)
+                out.mqtt.append(Publication(self.topics.ack, ack, qos=1))
             elif isinstance(a, Log):
                 log.log(a.level, a.text)
             elif isinstance(a, PhaseChanged):
@@ -669,9 +674,8 @@ class CompanionCore:
             cid = command_id_of(payload)
             out = Outbox()
             if cid is not None:
-                out.mqtt.append(
-                    (self.topics.ack, encode_ack(cid, self.cfg.agent_id, False, str(exc)), False)
-                )
+                ack = encode_ack(cid, self.cfg.agent_id, False, str(exc))
+                out.mqtt.append(Publication(self.topics.ack, ack, qos=1))
             return out
         log.info("fleet command %s (%s)", cmd.cmd, cmd.cmd_id)
         if cmd.cmd == "set-controller":
@@ -731,7 +735,7 @@ class CompanionCore:
             out.merge(self._keepalive(now_s))
         if now_s >= self._next_tel_s:
             self._next_tel_s = now_s + 1.0 / self.cfg.telemetry_hz
-            out.mqtt.append((self.topics.telemetry, self.telemetry().encode(), False))
+            out.mqtt.append(Publication(self.topics.telemetry, self.telemetry().encode()))
         out.merge(self._status(now_s))
         return out
 
@@ -780,7 +784,7 @@ class CompanionCore:
         if force or key != self._status_key or now_s >= self._next_status_s:
             self._status_key = key
             self._next_status_s = now_s + 1.0
-            out.mqtt.append((self.topics.status, self.status_payload(), True))
+            out.mqtt.append(Publication(self.topics.status, self.status_payload(), True, 1))
         return out
 
     def telemetry(self) -> Telemetry:

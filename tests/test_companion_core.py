@@ -89,7 +89,26 @@ class Pair:
     def command(self, cmd: str, **kw: Any) -> list[dict[str, Any]]:
         out = self.core.on_command(encode_command(f"c{self.k}", cmd, **kw), self.t)
         self.deliver(out)
-        return [json.loads(p) for t, p, _ in out.mqtt if t.endswith("/cmd/ack")]
+        return [json.loads(m.payload) for m in out.mqtt if m.topic.endswith("/cmd/ack")]
+
+
+def test_acks_and_status_are_qos_1_telemetry_qos_0(sc: Scenario) -> None:
+    """A lost ack makes the ground station hold a flying fleet (and a lost status hides a
+    phase change): both must arrive, QoS 1. Telemetry is replaced 5 times a second: QoS 0."""
+    core = CompanionCore(sc, companion_config(sc, 3, clock="sim"))
+    outs = [
+        core.on_command(encode_command("c1", "hold"), 1.0),  # refused: nothing to hold yet
+        core.on_command(b'{"v": 1, "cmd_id": "c2", "cmd": "jump"}', 1.1),  # malformed
+        core.tick(1.2),
+    ]
+    pubs = [m for out in outs for m in out.mqtt]
+    acks = [m for m in pubs if m.topic.endswith("/cmd/ack")]
+    assert [json.loads(m.payload)["cmd_id"] for m in acks] == ["c1", "c2"]
+    assert all(m.qos == 1 and not m.retain for m in acks)
+    status = [m for m in pubs if m.topic.endswith("/status")]
+    assert status and all(m.qos == 1 and m.retain for m in status)
+    tel = [m for m in pubs if m.topic.endswith("/telemetry")]
+    assert tel and all(m.qos == 0 and not m.retain for m in tel)
 
 
 def test_boot_to_ready_to_formation_to_landed(sc: Scenario) -> None:
