@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import logging
 import math
 import os
@@ -70,6 +71,7 @@ class CompanionApp:
         self._signals = 0
         self._stuck = False  # a task outlived its cancellation on exit
         self.latencies_ms: list[float] = []
+        self._record_started = False
 
     # -- plumbing --------------------------------------------------------------------------
     async def _dispatch(self, out: Outbox) -> None:
@@ -163,15 +165,30 @@ class CompanionApp:
             await asyncio.sleep(self.core.cfg.record_every_s)
             await self.save_record()
 
-    async def save_record(self) -> None:
+    async def save_record(self, final: bool = False) -> None:
+        """Periodic: the rows since the last save, as one segment (companion.record), so that
+        a save costs the same however long the flight; ``final``: the complete record file.
+        The file writes run in a thread; the loop only copies the new rows."""
         if self.record_path is None:
             return
-        self.core.refresh_meta()
-        snap = self.core.record.snapshot()
-        try:
-            from companion.record import write_npz_atomic
+        from companion.record import clear_record, finish_record, write_segment
 
-            await asyncio.to_thread(write_npz_atomic, self.record_path, snap)
+        rec = self.core.record
+        self.core.refresh_meta()
+        try:
+            if not self._record_started:  # a previous flight's record under this path
+                kept = await asyncio.to_thread(clear_record, self.record_path)
+                self._record_started = True
+                if kept is not None:
+                    log.warning("the unfinished record of a previous flight was kept as %s", kept)
+            if final:
+                await asyncio.to_thread(finish_record, self.record_path, rec.snapshot())
+                return
+            seg = rec.segment()
+            if seg is not None:
+                row0, end, arrays = seg
+                await asyncio.to_thread(write_segment, self.record_path, row0, arrays)
+                rec.mark_saved(end)
         except OSError as exc:
             log.error("cannot write the flight record %s: %s", self.record_path, exc)
 
@@ -279,6 +296,11 @@ class CompanionApp:
         # periodic drive: the control rate; event drive: only keep-alives, retries, telemetry
         periodic = self.core.cfg.drive == "periodic"
         period = 1.0 / self.core.sc.rates.control_hz if periodic else 0.05
+        # everything built so far (the scenario, numpy, pymavlink's tables, the core) lives as
+        # long as the process: frozen out of the collector's sight, a full collection takes
+        # microseconds instead of 13-24 ms (52 000 objects, measured on the 2-core machine)
+        gc.collect()
+        gc.freeze()
         tasks = [
             asyncio.create_task(self._mavlink_reader(), name="mavlink"),
             asyncio.create_task(self._ticker(period), name="tick"),
@@ -312,7 +334,7 @@ class CompanionApp:
                     ", ".join(sorted(t.get_name() for t in stuck)),
                     STOP_TASKS_TIMEOUT_S,
                 )
-            await self.save_record()
+            await self.save_record(final=True)
             self._keep_signing_reserve(final=True)
             with contextlib.suppress(Exception):
                 await self.link.aclose()

@@ -1,6 +1,15 @@
 """The companion's flight record (docs/interfaces.md): one row per accepted bearing frame,
 columnar, saved as NPZ atomically (temporary file + ``os.replace``), so a reader never sees a
-half-written file and a crash leaves the previous complete save.
+half-written file.
+
+During the flight the record is saved in segments: each periodic save writes only the rows
+since the previous one, as ``<record>.parts/<first row>.npz`` (atomic, with the meta of that
+moment), so a save costs the same at the first minute as at the end of an hour-long flight
+(rewriting the whole file every 10 s stalled the control loop for tens of ms after half an hour
+and wrote megabytes a second). On exit the complete record is written to ``<record>`` itself
+and the segments are removed. After a crash the segments hold every row up to the last
+periodic save: ``load_record`` reads them when ``<record>`` is missing, and
+``consolidate_record`` turns them into the one file.
 
 Columns: ``t_s (T,)`` frame times [s, fleet clock], ``e (T,3)``, ``eps (T,3)``,
 ``accel_cmd_enu (T,3)`` [m/s²] (NaN when not an acceleration setpoint), ``vel_cmd_enu (T,3)``
@@ -58,6 +67,7 @@ class FlightRecord:
         self.meta: dict[str, Any] = {"id": agent_id, **dict(meta)}
         k = len(self.neighbours)
         self._n = 0
+        self._saved = 0  # rows already in a saved segment
         self._cap = 0
         self._arr: dict[str, np.ndarray] = {}
         self._shapes: dict[str, tuple[tuple[int, ...], Any, Any]] = {
@@ -161,6 +171,22 @@ class FlightRecord:
         out["meta_json"] = np.array(json.dumps(self.meta, default=_jsonable))
         return out
 
+    def segment(self) -> tuple[int, int, dict[str, np.ndarray]] | None:
+        """(first row, end row, arrays) of the rows not saved yet, with the meta now; None if
+        there are none. The last row is left for the next segment (``update_last`` may still
+        fill it). Call ``mark_saved(end)`` once the segment is on disk."""
+        a, b = self._saved, self._n - 1
+        if b <= a:
+            return None
+        out = {name: arr[a:b].copy() for name, arr in self._arr.items()}
+        out["neighbours"] = np.array(self.neighbours, dtype=np.int64)
+        out["row0"] = np.array(a, dtype=np.int64)
+        out["meta_json"] = np.array(json.dumps(self.meta, default=_jsonable))
+        return a, b, out
+
+    def mark_saved(self, end: int) -> None:
+        self._saved = max(self._saved, min(end, self._n))
+
     def save(self, path: str | Path) -> None:
         """Write the record atomically."""
         write_npz_atomic(path, self.snapshot())
@@ -202,9 +228,108 @@ def write_npz_atomic(path: str | Path, arrays: Mapping[str, np.ndarray]) -> None
         raise
 
 
-def load_record(path: str | Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-    """(columns, meta) of a saved flight record."""
+def parts_dir(path: str | Path) -> Path:
+    """Where the segments of the record at ``path`` are saved during the flight."""
+    p = Path(path)
+    return p.with_name(p.name + ".parts")
+
+
+def segment_paths(path: str | Path) -> list[Path]:
+    """The saved segments of the record at ``path``, in row order (none: empty)."""
+    d = parts_dir(path)
+    if not d.is_dir():
+        return []
+    return sorted(q for q in d.iterdir() if q.suffix == ".npz" and q.stem.isdigit())
+
+
+def write_segment(path: str | Path, row0: int, arrays: Mapping[str, np.ndarray]) -> Path:
+    """One segment (rows from ``row0``) of the record at ``path``, atomically."""
+    q = parts_dir(path) / f"{row0:010d}.npz"
+    write_npz_atomic(q, arrays)
+    return q
+
+
+def clear_record(path: str | Path) -> Path | None:
+    """Make room for a new flight's record under ``path``: a previous complete record is
+    replaced (as a rewrite always did), but the segments of a flight that did not finish (a
+    crash, and a restart under the same path) are kept, joined into ``<name>.crashed-<k>.npz``
+    (the first free k), which is returned."""
+    p = Path(path)
+    kept = None
+    if segment_paths(p):
+        if not p.exists():
+            for k in range(1, 10_000):
+                kept = p.with_name(f"{p.stem}.crashed-{k}{p.suffix}")
+                if not kept.exists():
+                    break
+            cols, meta = _join_segments(p)
+            meta_json = np.array(json.dumps(meta, default=_jsonable))
+            assert kept is not None
+            write_npz_atomic(kept, {**cols, "meta_json": meta_json})
+        for q in segment_paths(p):
+            q.unlink(missing_ok=True)
+    with contextlib.suppress(OSError):
+        parts_dir(p).rmdir()
+    p.unlink(missing_ok=True)
+    return kept
+
+
+def finish_record(path: str | Path, arrays: Mapping[str, np.ndarray]) -> None:
+    """The complete record to ``path`` (atomic), then its segments removed (the file holds
+    every row they held). A crash in between leaves both: ``load_record`` reads the file."""
+    write_npz_atomic(path, arrays)
+    for q in segment_paths(path):
+        q.unlink(missing_ok=True)
+    with contextlib.suppress(OSError):
+        parts_dir(path).rmdir()
+
+
+def _read_npz(path: Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     with np.load(path, allow_pickle=False) as z:
         cols = {k: z[k] for k in z.files if k != "meta_json"}
         meta = json.loads(str(z["meta_json"])) if "meta_json" in z.files else {}
     return cols, meta
+
+
+def _join_segments(path: Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """The rows of every segment in order (a segment that starts before the rows gathered so
+    far ends is cut to the new rows), the meta of the last one."""
+    cols: dict[str, list[np.ndarray]] = {}
+    meta: dict[str, Any] = {}
+    neighbours = np.zeros(0, dtype=np.int64)
+    n = 0
+    for q in segment_paths(path):
+        c, meta = _read_npz(q)
+        row0 = int(c.pop("row0", n))
+        neighbours = c.pop("neighbours", neighbours)
+        rows = len(c["t_s"])
+        skip = max(0, n - row0)
+        if skip >= rows:
+            continue  # rows another segment already gave
+        for k, v in c.items():
+            cols.setdefault(k, []).append(v[skip:])
+        n += rows - skip
+    out = {k: np.concatenate(v) for k, v in cols.items()}
+    out["neighbours"] = neighbours
+    meta = {**meta, "record": "segments: the companion did not finish the record"}
+    return out, meta
+
+
+def load_record(path: str | Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """(columns, meta) of a saved flight record: the file, or, when there is none (the companion
+    did not exit cleanly), its segments joined."""
+    p = Path(path)
+    if not p.exists() and segment_paths(p):
+        return _join_segments(p)
+    return _read_npz(p)
+
+
+def consolidate_record(path: str | Path) -> bool:
+    """Turn the segments of a record left by a crash into the record file (atomic); False if
+    there was nothing to do (the file exists, or there are no segments)."""
+    p = Path(path)
+    if p.exists() or not segment_paths(p):
+        return False
+    cols, meta = _join_segments(p)
+    finish_record(p, {**cols, "meta_json": np.array(json.dumps(meta, default=_jsonable))})
+    return True

@@ -28,6 +28,7 @@ from typing import Any
 
 import yaml
 
+from companion.record import consolidate_record
 from fleet.broker import BrokerAddress
 from fleet.launch_core import Finish, LaunchCore, Publish, Say, Timeouts
 from fleet.outcome import FlightStatus, flight_status
@@ -521,6 +522,10 @@ async def fly_once(
     for name, rc in exit_codes.items():
         if not expected_stop(rc) and name not in {c.name for c in crashes}:
             problems.append(f"{name} ended with {describe_exit(rc)}")
+    for vid in sc.ids:  # a companion that did not exit cleanly left its record in segments
+        with contextlib.suppress(OSError, ValueError, KeyError):
+            if consolidate_record(paths.companion(vid)):
+                say(f"[{paths.controller}] companion {vid}: record joined from its segments")
     if not paths.truth.exists():
         problems.append(f"no ground truth written at {paths.truth}")
     fin = core.finish or Finish(False, core._failure or "aborted")

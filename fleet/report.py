@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from companion.record import load_record, segment_paths
 from fleet.metrics import (
     PAPER_TABLE_II,
     Summary,
@@ -109,6 +110,11 @@ def companion_records(run_dir: Path, sc: Scenario) -> dict[int, Record]:
     for vid in sc.ids:
         p = run_dir / f"companion-{vid}.npz"
         if not p.exists():
+            if segment_paths(p):  # a companion that did not exit cleanly: its segments
+                try:
+                    out[vid] = load_record(p)
+                except (OSError, ValueError, KeyError) as exc:
+                    print(f"fleet report: skipping {p}'s segments: {exc}", file=sys.stderr)
             continue
         try:
             d = _load_npz(p)
