@@ -26,7 +26,7 @@ from companion.core import CompanionCore, Outbox, Publication
 from companion.mavlink_codec import MavlinkSigning
 from companion.signing import TimestampFile
 from companion.transport import LinkError, MavlinkStream, open_stream
-from formation.mqtt import BrokerSpec, is_refusal, refusal_text
+from formation.mqtt import BrokerSpec, is_refusal, no_delay, refusal_text
 from formation.scenario import Scenario
 
 log = logging.getLogger("companion")
@@ -208,6 +208,7 @@ class CompanionApp:
                     keepalive=5,
                     timeout=5.0,
                 ) as client:
+                    no_delay(client)  # acks and statuses leave at once (formation.mqtt)
                     await client.subscribe([(t.bearings, 0), (t.cmd_fleet, 1), (t.cmd_own, 1)])
                     await client.publish(t.status, core.status_payload(), qos=1, retain=True)
                     self.mqtt_connects += 1

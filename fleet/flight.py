@@ -35,6 +35,7 @@ from fleet.outcome import FlightStatus, flight_status
 from fleet.procs import Crash, Supervisor, describe_exit
 from fleet.px4 import Px4StartError
 from formation.errors import ConfigError
+from formation.mqtt import no_delay
 from formation.scenario import Scenario
 
 
@@ -395,6 +396,7 @@ async def fly_once(
             )
         ident = f"fleet-launcher-{paths.controller}-{id(core)}"
         async with aiomqtt.Client(**broker.client_kwargs(), identifier=ident) as client:
+            no_delay(client)  # commands leave at once (formation.mqtt.no_delay)
             # a previous flight's retained statuses must not count as "ready": clear them first
             await _clear_retained(client, sc)
             await client.subscribe(f"swarm/{sc.fleet}/+/status", qos=1)

@@ -20,7 +20,13 @@ from pathlib import Path
 from typing import Any
 
 from fleet.launch_core import Finish, LaunchCore, Publish, Say, Timeouts
-from formation.mqtt import BrokerSpec, add_broker_arguments, broker_from_args, refusal_text
+from formation.mqtt import (
+    BrokerSpec,
+    add_broker_arguments,
+    broker_from_args,
+    no_delay,
+    refusal_text,
+)
 from formation.scenario import Scenario, load_scenario
 
 
@@ -45,6 +51,7 @@ async def start_flight(
         loop.add_signal_handler(sig, stop.set)
     e_m_last: float | None = None
     async with aiomqtt.Client(**broker.client_kwargs(), identifier=f"fleet-start-{sc.fleet}") as c:
+        no_delay(c)  # commands leave at once (formation.mqtt.no_delay)
         for t in ("+/status", "+/cmd/ack", "shim/status"):
             await c.subscribe(f"swarm/{sc.fleet}/{t}", qos=1)
 

@@ -288,3 +288,22 @@ def is_refusal(exc: BaseException) -> bool:
     return any(
         s in low for s in ("bad user", "not authori", "code:134", "code:135", "certificate verify")
     )
+
+
+def no_delay(client: Any) -> bool:
+    """Turn Nagle's algorithm off on a connected aiomqtt client's socket (paho-mqtt 2.x leaves
+    it on). One small message every 20 ms on a socket whose peer delays its ACKs (Linux: up to
+    40 ms when nothing goes back) was held in the kernel behind the previous one: the 25-35 ms
+    tail of bearing frame → setpoint (benchmarks/bench_companion.py). False if there is no TCP
+    socket to set (not connected, a WebSocket transport)."""
+    import socket
+
+    paho = getattr(client, "_client", None)
+    sock = paho.socket() if paho is not None else None
+    if sock is None or getattr(sock, "family", None) not in (socket.AF_INET, socket.AF_INET6):
+        return False
+    try:
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    except OSError:
+        return False
+    return True

@@ -29,7 +29,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from formation.errors import ConfigError
-from formation.mqtt import BrokerSpec, is_refusal, refusal_text
+from formation.mqtt import BrokerSpec, is_refusal, no_delay, refusal_text
 from formation.rotations import dcm_from_euler
 from formation.scenario import Agent, Scenario
 from sitl_shim.clock import SimClock, missing_answers
@@ -189,6 +189,7 @@ class MqttPublisher:
                     keepalive=5,
                     timeout=2.0,
                 ) as client:
+                    no_delay(client)  # each frame leaves at once (formation.mqtt.no_delay)
                     # a batch holds one frame per vehicle: not a "concerning" backlog
                     client.pending_calls_threshold = 1000
                     self.connected = True

@@ -70,3 +70,20 @@ async def test_command_acks_and_status_reach_the_ground_at_qos_1(
     assert [d["cmd_id"] for _, d in acks] == ["q1"]
     assert [q for q, _ in acks] == [1]
     assert all(q == 1 for t, q, _ in got if t.endswith("/status"))
+
+
+async def test_no_delay_turns_nagle_off_on_a_connected_client(mosquitto: tuple[str, int]) -> None:
+    """paho-mqtt leaves Nagle's algorithm on; the companion, the shim's publisher and the
+    launcher turn it off (a frame held behind an unacknowledged one waited up to 40 ms)."""
+    import socket
+
+    from formation.mqtt import no_delay
+
+    host, port = mosquitto
+    assert not no_delay(aiomqtt.Client(host, port))  # not connected: nothing to set
+    async with aiomqtt.Client(host, port, identifier="nodelay") as c:
+        sock = c._client.socket()
+        assert sock is not None
+        assert sock.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY) == 0  # paho's default
+        assert no_delay(c)
+        assert sock.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY) != 0
