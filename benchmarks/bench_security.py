@@ -199,6 +199,8 @@ async def run_one(tls: bool, signed: bool, seconds: float, hz: float, tmp: Path)
                 if time.perf_counter() >= next_hb:
                     ap.heartbeat(dest)
                     next_hb = time.perf_counter() + 0.5
+                if k % 2 == 0:  # at the initial position: form-up settles at once
+                    ap.position(dest, (0.0, 0.0, -float(sc.agent(AGENT).initial[2])))
                 sent[int(round(t_s * 1000))] = time.perf_counter()
                 await pub.publish(f"swarm/{fleet}/{AGENT}/bearings", frame(t_s, k + 1, nbrs))
                 if not started and status.get("phase") == "ready":
