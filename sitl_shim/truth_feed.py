@@ -14,6 +14,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import socket
 from collections.abc import Callable
 from typing import Any
 
@@ -54,6 +55,10 @@ class TruthFeed:
             log.error("MQTT truth feed: connection refused by %s: %s", self.spec.describe(), rc)
             return
         self.stats["connects"] += 1
+        sock = c.socket()  # Nagle off, as on every client of ours (formation.mqtt.no_delay)
+        if isinstance(sock, socket.socket) and sock.family in (socket.AF_INET, socket.AF_INET6):
+            with contextlib.suppress(OSError):
+                sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         c.subscribe(self.topic, qos=0)
 
     def _on_message(self, c: paho.Client, u: Any, m: paho.MQTTMessage) -> None:
