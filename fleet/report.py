@@ -353,13 +353,43 @@ def hold_before_start(
         return None
     lags = [v["start_lag_s"] for v in per.values() if v["start_lag_s"] is not None]
     mean = lambda k: float(np.nanmean([v[k] for v in per.values()]))  # noqa: E731
+    rows = [ids.index(i) for i in sc.ids if i in ids]
+    sep, pair, t_sep = prestart_separation(t_truth, pos[:, rows, :], t0)
     return {
         "vehicles": per,
         "held_s": min(float(v["held_s"] or 0.0) for v in per.values()),
         "est_rms_m": mean("est_rms_m"),
         "truth_rms_m": mean("truth_rms_m"),
         "start_lag_s": [min(lags), max(lags)] if lags else None,
+        "min_separation_m": sep if math.isfinite(sep) else None,
+        "min_separation_ids": None if pair is None else [sc.ids[pair[0]], sc.ids[pair[1]]],
+        "min_separation_t_s": t_sep,
     }
+
+
+#: a vehicle counts as airborne above this height [m] in the scenario frame (ground ≈ 0)
+AIRBORNE_Z_M = 0.5
+
+
+def prestart_separation(
+    t_s: FloatArray, pos: FloatArray, t0: float
+) -> tuple[float, tuple[int, int] | None, float | None]:
+    """The smallest true distance between two vehicles that are both airborne (above
+    ``AIRBORNE_Z_M``) before the start ``t0`` (takeoff, form-up, the hold in ``ready``): the
+    metres, the pair (columns of ``pos``), and when (seconds relative to ``t0``, negative).
+    (inf, None, None) when no two vehicles were airborne together before the start."""
+    before = np.asarray(t_s, dtype=float) < t0
+    p = np.asarray(pos, dtype=float)[before]
+    best, pair, when = math.inf, None, None
+    for a in range(p.shape[1]):
+        for b in range(a + 1, p.shape[1]):
+            d = np.linalg.norm(p[:, a] - p[:, b], axis=1)
+            ok = np.isfinite(d) & (p[:, a, 2] > AIRBORNE_Z_M) & (p[:, b, 2] > AIRBORNE_Z_M)
+            if ok.any():
+                k = int(np.argmin(np.where(ok, d, np.inf)))
+                if d[k] < best:
+                    best, pair, when = float(d[k]), (a, b), float(t_s[before][k] - t0)
+    return best, pair, when
 
 
 def rel_diff(stack: float, lab: float) -> float | None:
@@ -411,6 +441,17 @@ def build_report(run_dir: str | Path, lab: bool = True, plots: bool = True) -> d
     out["complete"] = all(f["complete"] for f in flights.values())
     out["safety_radius_m"] = sc.safety.min_separation_m
     out["failed"] = {k: r.summary.verdict() for k, r in runs.items() if r.summary.failed}
+    for k, r in runs.items():  # the safety radius holds before the start too
+        h = r.diagnostics.get("hold") or {}
+        sep = h.get("min_separation_m")
+        if sep is not None and sep < sc.safety.min_separation_m:
+            a, b = h["min_separation_ids"]
+            why = (
+                f"min separation {sep:.3f} m < safety radius {sc.safety.min_separation_m:g} m "
+                f"before the start (vehicles {a} and {b}, {h['min_separation_t_s']:.1f} s)"
+            )
+            prev = out["failed"].get(k)
+            out["failed"][k] = f"{prev}, {why}" if prev else f"FAILED: {why}"
     out["stack"] = {k: r.diagnostics for k, r in runs.items()}
     out["autopilot"] = next((r.autopilot for r in runs.values()), "sitl-shim")
     out["leader_floor"] = {
@@ -700,20 +741,27 @@ def render_markdown(summary: dict[str, Any]) -> str:
             "",
             "## Before the start: held at the initial positions",
             "",
-            "| controller | held [s] | estimate RMS [m] | truth RMS [m] | start after t0 [s] |",
-            "|---|---:|---:|---:|---|",
+            "| controller | held [s] | estimate RMS [m] | truth RMS [m] | start after t0 [s] "
+            "| min separation [m] |",
+            "|---|---:|---:|---:|---|---:|",
         ]
         for k, h in held:
             lag = h.get("start_lag_s")
             lag_s = f"{lag[0]:.3f} .. {lag[1]:.3f}" if lag else "–"
+            sep = h.get("min_separation_m")
+            sep_s = _f(sep, 3)
+            if sep is not None and sep < summary.get("safety_radius_m", 0.5):
+                sep_s += " **FAILED**"
             lines.append(
                 f"| {k.upper()} | {_f(h['held_s'], 1)} | {_f(h['est_rms_m'], 3)} | "
-                f"{_f(h['truth_rms_m'], 3)} | {lag_s} |"
+                f"{_f(h['truth_rms_m'], 3)} | {lag_s} | {sep_s} |"
             )
         lines += [
             "",
             "RMS distance to the scenario's initial position while `ready`, mean over the "
-            "vehicles: the autopilot's own estimate, and the ground truth.",
+            "vehicles: the autopilot's own estimate, and the ground truth. Min separation: the "
+            "closest two airborne vehicles came in the truth before the start (takeoff, "
+            "form-up, the hold).",
         ]
     plots = summary.get("plots", {})
     if plots:

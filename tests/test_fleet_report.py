@@ -4,6 +4,7 @@ truth is the lab's own series, formation time is shim time − t0, the files are
 from __future__ import annotations
 
 import json
+import math
 import shutil
 from pathlib import Path
 from typing import Any
@@ -462,3 +463,22 @@ def test_hold_before_start_measures_estimate_and_truth_against_the_initial_posit
     for d, _ in records.values():
         d["phase"] = np.zeros_like(phase)
     assert hold_before_start(truth, records, sc, t0=7.0) is None
+
+
+def test_prestart_separation_counts_airborne_vehicles_before_the_start_only() -> None:
+    """The safety radius holds in the air before the start too (takeoff, form-up, the hold):
+    the closest airborne pair before t0, not pairs on the ground and not after the start."""
+    from fleet.report import prestart_separation
+
+    t = np.arange(0.0, 10.0, 0.1)
+    pos = np.zeros((len(t), 4, 3))
+    pos[:, 0] = [0.0, 0.0, 3.0]
+    pos[:, 1] = [2.0, 0.0, 3.0]
+    pos[:, 2] = [5.0, 0.0, 0.0]  # vehicles 3 and 4 stand on the ground 0.2 m apart
+    pos[:, 3] = [5.2, 0.0, 0.0]
+    pos[(t >= 4.0) & (t < 4.5), 1] = [0.0, 0.4, 3.0]  # vehicle 2 swings to 0.4 m of 1 at 4 s
+    pos[t >= 8.0, 1] = [0.0, 0.1, 3.0]  # and to 0.1 m after the start (formation: not counted)
+    sep, pair, when = prestart_separation(t, pos, t0=7.0)
+    assert sep == pytest.approx(0.4) and pair == (0, 1) and when == pytest.approx(-3.0)
+    # nobody airborne together before the start: nothing to say
+    assert prestart_separation(t, pos[:, [0, 2, 3]], t0=7.0) == (math.inf, None, None)
