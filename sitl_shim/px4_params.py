@@ -62,6 +62,10 @@ def _i(name: str, default: int, lo: int, hi: int, unit: str, desc: str) -> Param
 
 # PX4 v1.16 defaults and ranges (parameter reference, docs.px4.io).
 PX4_PARAMS: tuple[ParamSpec, ...] = (
+    # the EKF's IMU noise: accepted so that one scenario file flies the shim and real PX4
+    # (configs/conditions/px4-sih-ekf.yaml); the shim has no EKF and does not read them
+    _f("EKF2_ACC_NOISE", 0.35, 0.01, 1.0, "m/s^2", "EKF accelerometer noise (shim: unused)"),
+    _f("EKF2_GYR_NOISE", 0.015, 0.0001, 0.1, "rad/s", "EKF rate gyro noise (shim: unused)"),
     _f("COM_DISARM_LAND", 2.0, -1.0, 20.0, "s", "auto-disarm delay after landing (<=0 off)"),
     _f("COM_DISARM_PRFLT", 10.0, -1.0, 20.0, "s", "auto-disarm if no takeoff after arming"),
     _f("COM_OF_LOSS_T", 1.0, 0.0, 60.0, "s", "offboard loss timeout"),
