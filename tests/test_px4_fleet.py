@@ -1,10 +1,14 @@
 """The product against the real PX4 v1.16 SITL + SIH binary (``PX4_SIH_DIR``, default
 ``../shared/px4``; skipped, with that reason, only where it is missing).
 
-1. A 5-vehicle fleet through ``fleet run --autopilot px4-sih``: every PX4 booted 2 s after the
-   previous one (separate boot clocks), takeoff to the scenario's altitude, form-up, 20 s held
-   at the initial positions before the start, the formation flown on the UTC fleet clock, and
-   at the end SIGTERM → Hold confirmed; every PX4 stopped.
+0. In CI: a short 5-vehicle formation flown to convergence on five PX4s
+   (``configs/small5-px4-wide.yaml``: small5-px4 spread out for GPS-grade estimates, PX4's EKF2
+   told SIH's IMU noise), booted 2 s apart, 10 s held, 30 s of formation (~100 s of wall time).
+1. Slow tests, small5-px4 with PX4's default EKF2: a 5-vehicle fleet through ``fleet run
+   --autopilot px4-sih``, every PX4 booted 2 s after the previous one (separate boot clocks),
+   takeoff to the scenario's altitude, form-up, 20 s held at the initial positions before the
+   start, the formation flown on the UTC fleet clock, and at the end SIGTERM → Hold confirmed;
+   every PX4 stopped.
 2. One vehicle, one companion, bearings published by the test: OFFBOARD confirmed from the
    heartbeat, a foreign system's traffic dropped and counted, and after a SIGKILL of the
    companion PX4's own offboard-loss failsafe.
@@ -86,10 +90,101 @@ def px4_fleet_run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Pa
     yield out, r.stderr + f"\nexit {r.returncode}"
 
 
-# The two small5 tests below are slow (make test-all), not in CI: each PX4 boot draws a new EKF
-# error on simulated GPS, and in 3 of 8 fleet runs this session one such draw broke a bound
-# (a vehicle's estimate hold 0.31 m; a height 0.64 m off; two vehicles 0.46 m apart). Those
-# are PX4's estimator, not the companion, but a CI that fails on them lands nothing.
+@pytest.fixture(scope="module")
+def px4_ci_run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Path, str, int]]:
+    out = tmp_path_factory.mktemp("px4ci") / "run"
+    cmd = [*netns_prefix(), str(BIN / "fleet"), "run", str(ROOT / "configs" / CI_SCENARIO)]
+    cmd += ["--autopilot", "px4-sih", "--px4", str(PX4_DIR), "--controller", "sta"]
+    cmd += ["--hold-before-start", "10", "--px4-boot-stagger", "2", "--no-lab", "--out", str(out)]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=600, stdin=subprocess.DEVNULL)
+    yield out, r.stderr[-4000:], r.returncode
+
+
+CI_SCENARIO = "small5-px4-wide.yaml"
+
+
+@NEEDS_PX4
+def test_a_short_px4_formation_flies_to_convergence(px4_ci_run: tuple[Path, str, int]) -> None:
+    """Five real PX4s (booted 2 s apart) take off, form up, hold 10 s, fly 30 s of formation on
+    the fleet's clock and converge; nobody comes within the 0.5 m safety radius at any time in
+    the air; at the end Hold is confirmed and every PX4 is stopped.
+
+    The configuration is not PX4's stock EKF: ``conditions/px4-sih-ekf.yaml`` sets EKF2_ACC_NOISE
+    1.0 and EKF2_GYR_NOISE 0.1 (SIH's IMU noise is larger than EKF2's defaults assume; the
+    sensors themselves are PX4's defaults), which takes the EKF's per-boot error from 0.1-0.4 m
+    sd to 0.03-0.12 m; and the formation is small5's at 1.5x spacing. The default-EKF small5-px4
+    runs are the slow tests below. The tolerances come from the boots measured below the test."""
+    out, log, rc = px4_ci_run
+    run = json.loads((out / "sta" / "run.json").read_text())
+    summary = json.loads((out / "summary.json").read_text())
+    assert run["ok"] and rc == 0, log
+    assert summary["autopilot"] == "px4-sih" and summary["complete"], log
+    # the safety radius holds in the air before the start (takeoff, form-up, hold) and in the
+    # formation: nothing in `failed`, and both minima checked by number
+    assert not summary["failed"], summary["failed"]
+    s, floor = summary["sta"], summary["leader_floor"]["sta"]
+    hold = summary["stack"]["sta"]["hold"]
+    assert s["min_separation_m"] >= 0.5 and hold["min_separation_m"] >= 0.5, (s, hold)
+    for vid in (1, 2, 3, 4, 5):
+        cols, meta = load_record(out / "sta" / f"companion-{vid}.npz")
+        names = {int(k): v for k, v in meta["phase_names"].items()}
+        phases = [names[int(p)] for p in cols["phase"]]
+        for want in ("takeoff", "form_up", "ready", "formation"):
+            assert want in phases, (vid, sorted(set(phases)))
+        text = (out / "sta" / "logs" / f"companion-{vid}.log").read_text()
+        assert "mode confirmed by the heartbeat (mode OFFBOARD" in text
+        held = "mode confirmed by the heartbeat (mode AUTO.LOITER" in text
+        assert held or "AUTO.LOITER confirmed" in text, text[-2000:]
+    # held at the initial positions: the issue's 0.3 m in PX4's estimate, 0.5 m in SIH's truth
+    assert hold["held_s"] >= 8.0 and hold["est_rms_m"] <= 0.3, hold
+    for vid, h in hold["vehicles"].items():
+        assert h["truth_rms_m"] <= 0.5, (vid, h)
+    # started together on the fleet's clock although every PX4 has its own boot clock: within
+    # one control period (20 ms) of each other. The first formation sample is 5-20 ms after t0,
+    # once 195 ms for all five alike (the shared bearing stream stalled at a load of 16)
+    lag = hold["start_lag_s"]
+    assert lag[1] - lag[0] <= 0.02 + 1e-9 and 0.0 <= lag[0] <= 0.5, hold
+    # converged: e_m fell from its start to within E_M_ABOVE_FLOOR of the leader floor (the
+    # e_m the leaders' true geometry allows), and below E_M_SHARE of where it started
+    em0 = _e_m_at_start(out)
+    med = s["table_ii"]["median"]
+    assert med <= floor["median"] + E_M_ABOVE_FLOOR, (s["table_ii"], floor)
+    assert med <= E_M_SHARE * em0, (med, em0)
+    assert not s["diverged"]
+    assert not [p for p in Path("/proc").iterdir() if p.name.isdigit() and _is_px4(p)]
+
+
+# Seven boots of this test's configuration (benchmarks/results/px4-small5-px4-wide.json, load
+# average 10-17 on the 2-core machine), min .. max: e_m median over [15, 30] s 0.038 .. 0.084,
+# leader floor 0.017 .. 0.036, so 0.015 .. 0.056 above it; e_m median / e_m at the start
+# 0.14 .. 0.41; min separation 1.96 m in the formation and 1.87 m in the air before it; the hold:
+# 0.12 .. 0.16 m RMS by the estimate (fleet), at most 0.37 m RMS in truth (any vehicle); every
+# boot started all five in the same control period; 91 .. 114 s of wall time per run.
+E_M_ABOVE_FLOOR = 0.1
+E_M_SHARE = 0.6
+
+
+def _e_m_at_start(out: Path) -> float:
+    """Median e_m over the first second of the formation (SIH truth)."""
+    from fleet.metrics import e_m_series
+    from formation.scenario import load_scenario
+
+    sc = load_scenario(out / "scenario.yaml")
+    truth = np.load(out / "sta" / "truth.npz")
+    t0 = float(json.loads((out / "sta" / "run.json").read_text())["t0_s"])
+    ids = [int(i) for i in truth["ids"]]
+    t = np.asarray(truth["t_s"], dtype=float) - t0
+    pos = np.asarray(truth["pos_enu_m"], dtype=float)[:, [ids.index(i) for i in sc.ids]]
+    em = e_m_series(pos, sc.row_edges(), sc.desired_edge_bearings(), len(sc.follower_ids))
+    return float(np.median(em[(t >= 0.0) & (t <= 1.0)]))
+
+
+# The two small5 tests below are slow (make test-all), not in CI: they fly small5-px4 with
+# PX4's default EKF2, which over-trusts SIH's noisy IMU and dead-reckons a new error every boot
+# (docs/px4-observations.md (n)); in 3 of 8 fleet runs one such draw broke a bound (a vehicle's
+# estimate hold 0.31 m; a height 0.64 m off; two vehicles 0.46 m apart), and small5-px4's
+# 1.36 m between vehicles 1 and 5 let them come 0.33 m close in the hold before the start
+# (now a failure of the run). The CI test above flies the configuration that avoids both.
 @NEEDS_PX4
 @pytest.mark.slow
 def test_a_px4_fleet_takes_off_forms_up_holds_and_starts_together(
