@@ -91,10 +91,30 @@ def one_run(
     if not sp.exists():
         res["error"] = proc.stderr[-2000:]
         return res
-    s = json.loads(sp.read_text())
+    return res | summarise(out)
+
+
+def e_m_at_start(out: Path) -> float:
+    """Median e_m over the first second of the formation (from the truth record)."""
+    from fleet.metrics import e_m_series
+
+    sc = load_scenario(out / "scenario.yaml")
+    truth = np.load(out / "sta" / "truth.npz")
+    run = json.loads((out / "sta" / "run.json").read_text())
+    ids = [int(i) for i in truth["ids"]]
+    t = np.asarray(truth["t_s"], dtype=float) - float(run["t0_s"])
+    pos = np.asarray(truth["pos_enu_m"], dtype=float)[:, [ids.index(i) for i in sc.ids]]
+    em = e_m_series(pos, sc.row_edges(), sc.desired_edge_bearings(), len(sc.follower_ids))
+    return float(np.median(em[(t >= 0.0) & (t <= 1.0)]))
+
+
+def summarise(out: Path) -> dict[str, Any]:
+    """The figures of one `fleet run` directory (STA) that README and the tests quote."""
+    s = json.loads((out / "summary.json").read_text())
     sta = s.get("sta", {})
     hold = s.get("stack", {}).get("sta", {}).get("hold") or {}
-    res |= {
+    per = hold.get("vehicles") or {}
+    return {
         "status": s["flights"]["sta"]["text"] or s["flights"]["sta"]["status"],
         "window_s": s["flights"]["sta"]["metric_window_s"],
         "table_ii": sta.get("table_ii"),
@@ -105,10 +125,15 @@ def one_run(
         "hold_held_s": hold.get("held_s"),
         "hold_est_rms_m": hold.get("est_rms_m"),
         "hold_truth_rms_m": hold.get("truth_rms_m"),
+        "hold_est_rms_max_m": max((v["est_rms_m"] for v in per.values()), default=None),
+        "hold_truth_rms_max_m": max((v["truth_rms_m"] for v in per.values()), default=None),
         "start_lag_s": hold.get("start_lag_s"),
+        "prestart_min_separation_m": hold.get("min_separation_m"),
+        "prestart_min_separation_ids": hold.get("min_separation_ids"),
+        "prestart_min_separation_t_s": hold.get("min_separation_t_s"),
+        "e_m_start": e_m_at_start(out) if sta else None,
         "failed": s.get("failed", {}).get("sta"),
     }
-    return res
 
 
 def main() -> int:
@@ -125,13 +150,31 @@ def main() -> int:
         help="leave out the shim comparison runs (the file as is, and the px4_sih profile)",
     )
     ap.add_argument("--json", type=Path, default=None, help="results file")
+    ap.add_argument(
+        "--adopt",
+        type=Path,
+        default=None,
+        metavar="JSONL",
+        help="fly nothing: summarise PX4 runs already flown with this benchmark's command line, "
+        "one JSON object per line with out (the --out directory), rc, wall_s, load0, load1",
+    )
     args = ap.parse_args()
     sc = load_scenario(ROOT / args.scenario)
     dest = args.json or ROOT / "benchmarks" / "results" / f"px4-{sc.name}.json"
     runs: list[dict[str, Any]] = []
+    if args.adopt is not None:
+        for line in args.adopt.read_text().splitlines():
+            a = json.loads(line)
+            r: dict[str, Any] = {"autopilot": "px4-sih", "set": [], "exit_code": a["rc"]}
+            r |= {"wall_s": a["wall_s"], "load_before": [float(x) for x in a["load0"].split()]}
+            r["load_after"] = [float(x) for x in a["load1"].split()]
+            out = Path(a["out"])
+            runs.append(r | summarise(out) if (out / "summary.json").exists() else r)
     with tempfile.TemporaryDirectory(prefix="bench-px4-") as tmp:
         shim: list[tuple[str, tuple[str, ...]]] = [("sitl-shim", ()), ("sitl-shim", PROFILE)]
         plan = ([] if args.no_shim else shim) + [("px4-sih", ())] * args.runs
+        if args.adopt is not None:
+            plan = []
         for i, (autopilot, sets) in enumerate(plan):
             what = f"{autopilot} {' '.join(sets)}".strip()
             print(f"== run {i + 1}/{len(plan)}: {sc.name} on {what}", flush=True)
@@ -155,6 +198,21 @@ def main() -> int:
                 round(max(r["hold_truth_rms_m"] for r in px4), 3),
             ],
             "diverged_or_failed": sum(1 for r in px4 if r.get("failed")),
+            "prestart_min_separation_m": round(
+                min(r.get("prestart_min_separation_m") or np.inf for r in px4), 3
+            ),
+            "hold_est_rms_m": [
+                round(min(r["hold_est_rms_m"] for r in px4), 3),
+                round(max(r["hold_est_rms_m"] for r in px4), 3),
+            ],
+            "median_above_floor": [
+                round(min(r["table_ii"]["median"] - r["leader_floor"]["median"] for r in px4), 4),
+                round(max(r["table_ii"]["median"] - r["leader_floor"]["median"] for r in px4), 4),
+            ],
+            "median_over_start": [
+                round(min(r["table_ii"]["median"] / r["e_m_start"] for r in px4), 3),
+                round(max(r["table_ii"]["median"] / r["e_m_start"] for r in px4), 3),
+            ],
         }
     result = {
         "scenario": args.scenario,
