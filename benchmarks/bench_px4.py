@@ -156,7 +156,8 @@ def main() -> int:
         default=None,
         metavar="JSONL",
         help="fly nothing: summarise PX4 runs already flown with this benchmark's command line, "
-        "one JSON object per line with out (the --out directory), rc, wall_s, load0, load1",
+        "one JSON object per line with out (the --out directory), rc, wall_s, load0, load1 and "
+        "optionally set (the --set/--conditions arguments flown)",
     )
     args = ap.parse_args()
     sc = load_scenario(ROOT / args.scenario)
@@ -165,7 +166,8 @@ def main() -> int:
     if args.adopt is not None:
         for line in args.adopt.read_text().splitlines():
             a = json.loads(line)
-            r: dict[str, Any] = {"autopilot": "px4-sih", "set": [], "exit_code": a["rc"]}
+            r: dict[str, Any] = {"autopilot": "px4-sih", "set": a.get("set", [])}
+            r["exit_code"] = a["rc"]
             r |= {"wall_s": a["wall_s"], "load_before": [float(x) for x in a["load0"].split()]}
             r["load_after"] = [float(x) for x in a["load1"].split()]
             out = Path(a["out"])

@@ -6,7 +6,7 @@
 # point, so two vehicles' true distance wanders by ~0.45 m (1 sd) along the line between them.
 # small5-px4 puts vehicles 1 and 5 1.36 m apart at the start and 0.63 m apart horizontally on the
 # ground below it: in the hold before the start they came 0.33 m apart in SIH's truth
-# (benchmarks/results/px4-small5-ci.json). Here the desired formation is small5's scaled 1.5x
+# (benchmarks/results/px4-small5-px4-30s.json). Here the desired formation is small5's scaled 1.5x
 # (xy, and z about 3 m, then 1 m higher: at least 2.7 m between any two vehicles), the followers
 # start 0.6-0.7 m off it, every pair at least 2.1 m apart and every pair of ground points
 # (homes below the initial positions) at least 1.6 m apart horizontally: >= 3.5 sd of that

@@ -182,9 +182,10 @@ def _e_m_at_start(out: Path) -> float:
 # The two small5 tests below are slow (make test-all), not in CI: they fly small5-px4 with
 # PX4's default EKF2, which over-trusts SIH's noisy IMU and dead-reckons a new error every boot
 # (docs/px4-observations.md (n)); in 3 of 8 fleet runs one such draw broke a bound (a vehicle's
-# estimate hold 0.31 m; a height 0.64 m off; two vehicles 0.46 m apart), and small5-px4's
-# 1.36 m between vehicles 1 and 5 let them come 0.33 m close in the hold before the start
-# (now a failure of the run). The CI test above flies the configuration that avoids both.
+# estimate hold 0.31 m; a height 0.64 m off; two vehicles 0.46 m apart), and of 4 boots since
+# 3 failed (all "diverged"; 0.33 m close in the hold, vehicles 1 and 5 of small5-px4's 1.36 m,
+# now a failure of the run; 0.38 m close in the formation). The CI test above flies the
+# configuration that passed every boot (benchmarks/results/px4-small5-px4-*.json).
 @NEEDS_PX4
 @pytest.mark.slow
 def test_a_px4_fleet_takes_off_forms_up_holds_and_starts_together(
