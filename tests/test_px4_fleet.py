@@ -125,12 +125,20 @@ def test_a_short_px4_formation_flies_to_convergence(px4_ci_run: tuple[Path, str,
     s, floor = summary["sta"], summary["leader_floor"]["sta"]
     hold = summary["stack"]["sta"]["hold"]
     assert s["min_separation_m"] >= 0.5 and hold["min_separation_m"] >= 0.5, (s, hold)
+    truth = np.load(out / "sta" / "truth.npz")
+    ids, tt = list(truth["ids"]), truth["t_s"]
+    initial_z = {1: 4.0, 2: 4.0, 3: 4.3, 4: 3.4, 5: 2.2}
     for vid in (1, 2, 3, 4, 5):
         cols, meta = load_record(out / "sta" / f"companion-{vid}.npz")
         names = {int(k): v for k, v in meta["phase_names"].items()}
         phases = [names[int(p)] for p in cols["phase"]]
         for want in ("takeoff", "form_up", "ready", "formation"):
             assert want in phases, (vid, sorted(set(phases)))
+        # took off to the scenario's altitude: in `ready`, SIH's truth within 0.5 m of it
+        ready = np.array([p == "ready" for p in phases])
+        in_ready = (tt >= cols["t_s"][ready][0]) & (tt <= cols["t_s"][ready][-1])
+        z = float(np.median(truth["pos_enu_m"][in_ready, ids.index(vid), 2]))
+        assert abs(z - initial_z[vid]) < 0.5, (vid, z)
         text = (out / "sta" / "logs" / f"companion-{vid}.log").read_text()
         assert "mode confirmed by the heartbeat (mode OFFBOARD" in text
         held = "mode confirmed by the heartbeat (mode AUTO.LOITER" in text
@@ -140,7 +148,7 @@ def test_a_short_px4_formation_flies_to_convergence(px4_ci_run: tuple[Path, str,
     for vid, h in hold["vehicles"].items():
         assert h["truth_rms_m"] <= 0.5, (vid, h)
     # started together on the fleet's clock although every PX4 has its own boot clock: within
-    # one control period (20 ms) of each other. The first formation sample is 5-20 ms after t0,
+    # one control period (20 ms) of each other. The first formation sample is 5-26 ms after t0,
     # once 195 ms for all five alike (the shared bearing stream stalled at a load of 16)
     lag = hold["start_lag_s"]
     assert lag[1] - lag[0] <= 0.02 + 1e-9 and 0.0 <= lag[0] <= 0.5, hold
@@ -158,8 +166,9 @@ def test_a_short_px4_formation_flies_to_convergence(px4_ci_run: tuple[Path, str,
 # average 10-17 on the 2-core machine), min .. max: e_m median over [15, 30] s 0.038 .. 0.084,
 # leader floor 0.017 .. 0.036, so 0.015 .. 0.056 above it; e_m median / e_m at the start
 # 0.14 .. 0.41; min separation 1.96 m in the formation and 1.87 m in the air before it; the hold:
-# 0.12 .. 0.16 m RMS by the estimate (fleet), at most 0.37 m RMS in truth (any vehicle); every
-# boot started all five in the same control period; 91 .. 114 s of wall time per run.
+# 0.12 .. 0.16 m RMS by the estimate (fleet), at most 0.37 m RMS in truth (any vehicle), its
+# height in `ready` at most 0.23 m off the scenario's; every boot started all five in the same
+# control period; 91 .. 114 s of wall time per run.
 E_M_ABOVE_FLOOR = 0.1
 E_M_SHARE = 0.6
 
