@@ -111,8 +111,8 @@ def test_a_short_px4_formation_flies_to_convergence(px4_ci_run: tuple[Path, str,
 
     The configuration is not PX4's stock EKF: ``conditions/px4-sih-ekf.yaml`` sets EKF2_ACC_NOISE
     1.0 and EKF2_GYR_NOISE 0.1 (SIH's IMU noise is larger than EKF2's defaults assume; the
-    sensors themselves are PX4's defaults), which takes the EKF's per-boot error from 0.1-0.4 m
-    sd to 0.03-0.12 m; and the formation is small5's at 1.5x spacing. The default-EKF small5-px4
+    sensors themselves are PX4's defaults), which takes the EKF's per-boot error from 0.06-0.40 m
+    sd to 0.03-0.15 m; and the formation is small5's at 1.5x spacing. The default-EKF small5-px4
     runs are the slow tests below. The tolerances come from the boots measured below the test."""
     out, log, rc = px4_ci_run
     run = json.loads((out / "sta" / "run.json").read_text())

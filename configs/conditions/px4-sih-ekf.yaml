@@ -5,10 +5,10 @@
 # GPS reports eph 0.9 m / sacc 0.4 m/s (its true noise: 0.2 m, 0.13 m east, 0.5 m up, white) and
 # EKF2 takes the larger of that and EKF2_GPS_P_NOISE, so no parameter makes it trust the GPS
 # more. Over-trusting the IMU, each boot's EKF dead-reckons a new slow wander: in a 40 s hover
-# the estimate was 0.17-0.22 m (east) / 0.09-0.14 m (north) / 0.22-0.40 m (up) sd off the truth,
-# with means up to 0.16 m / 0.2 m, and its yaw -6.6..+15.8 deg off (4 boots). With the two
-# parameters at their maxima (still below SIH's noise): 0.04 / 0.03 / 0.12 m sd, means within
-# 0.02 m, yaw -1.1 deg (docs/px4-observations.md (n)). The sensors stay PX4's defaults; only the
-# estimator's model of them changes, as one tunes EKF2 to a real IMU. The shim accepts and
-# ignores both (it has no EKF).
+# the estimate was 0.12-0.21 m (east) / 0.06-0.14 m (north) / 0.21-0.40 m (up) sd off the truth,
+# with means up to 0.16 m / 0.2 m, and its yaw -6.6..+15.8 deg off (5 boots). With the two
+# parameters at their maxima (still below SIH's noise): 0.04-0.07 / 0.03-0.05 / 0.10-0.15 m sd,
+# means within 0.06 m, yaw -3.1..+2.7 deg (4 boots; docs/px4-observations.md (n)). The sensors
+# stay PX4's defaults; only the estimator's model of them changes, as one tunes EKF2 to a real
+# IMU. The shim accepts and ignores both (it has no EKF).
 px4_params: {EKF2_ACC_NOISE: 1.0, EKF2_GYR_NOISE: 0.1}
