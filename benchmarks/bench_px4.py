@@ -108,6 +108,19 @@ def e_m_at_start(out: Path) -> float:
     return float(np.median(em[(t >= 0.0) & (t <= 1.0)]))
 
 
+def stream_gaps(out: Path) -> tuple[float, float]:
+    """The fleet's truth/bearing stream during the formation: its longest gap [s] and the time
+    lost in gaps longer than 0.1 s (50 Hz when the machine keeps up). Seen: 0.5-1.9 s of 30 s
+    in runs that converged, 2.4-4.6 s in ones an overloaded machine spoiled."""
+    truth = np.load(out / "sta" / "truth.npz")
+    run = json.loads((out / "sta" / "run.json").read_text())
+    t = np.asarray(truth["t_s"], dtype=float) - float(run["t0_s"])
+    dt = np.diff(np.sort(t[(t >= 0.0) & (t <= float(run.get("duration_s") or 1e9))]))
+    if not dt.size:
+        return float("nan"), float("nan")
+    return float(dt.max()), float(dt[dt > 0.1].sum())
+
+
 def summarise(out: Path) -> dict[str, Any]:
     """The figures of one `fleet run` directory (STA) that README and the tests quote."""
     s = json.loads((out / "summary.json").read_text())
@@ -132,6 +145,8 @@ def summarise(out: Path) -> dict[str, Any]:
         "prestart_min_separation_ids": hold.get("min_separation_ids"),
         "prestart_min_separation_t_s": hold.get("min_separation_t_s"),
         "e_m_start": e_m_at_start(out) if sta else None,
+        "stream_gap_max_s": stream_gaps(out)[0] if sta else None,
+        "stream_stalled_s": stream_gaps(out)[1] if sta else None,
         "failed": s.get("failed", {}).get("sta"),
     }
 

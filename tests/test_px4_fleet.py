@@ -121,7 +121,7 @@ def test_a_short_px4_formation_flies_to_convergence(px4_ci_run: tuple[Path, str,
     assert summary["autopilot"] == "px4-sih" and summary["complete"], log
     # the safety radius holds in the air before the start (takeoff, form-up, hold) and in the
     # formation: nothing in `failed`, and both minima checked by number
-    assert not summary["failed"], summary["failed"]
+    assert not summary["failed"], (summary["failed"], _stalled_s(out))
     s, floor = summary["sta"], summary["leader_floor"]["sta"]
     hold = summary["stack"]["sta"]["hold"]
     assert s["min_separation_m"] >= 0.5 and hold["min_separation_m"] >= 0.5, (s, hold)
@@ -156,21 +156,36 @@ def test_a_short_px4_formation_flies_to_convergence(px4_ci_run: tuple[Path, str,
     # e_m the leaders' true geometry allows), and below E_M_SHARE of where it started
     em0 = _e_m_at_start(out)
     med = s["table_ii"]["median"]
-    assert med <= floor["median"] + E_M_ABOVE_FLOOR, (s["table_ii"], floor)
-    assert med <= E_M_SHARE * em0, (med, em0)
-    assert not s["diverged"]
+    why = (s["table_ii"], floor, em0, _stalled_s(out))
+    assert med <= floor["median"] + E_M_ABOVE_FLOOR, why
+    assert med <= E_M_SHARE * em0, why
+    assert not s["diverged"], why
     assert not [p for p in Path("/proc").iterdir() if p.name.isdigit() and _is_px4(p)]
 
 
-# Seven boots of this test's configuration (benchmarks/results/px4-small5-px4-wide.json, load
-# average 10-17 on the 2-core machine), min .. max: e_m median over [15, 30] s 0.038 .. 0.084,
+# Eight boots of this test's configuration that the machine kept up with
+# (benchmarks/results/px4-small5-px4-wide.json, load average 8-20 on the 2-core machine), min ..
+# max: e_m median over [15, 30] s 0.038 .. 0.084,
 # leader floor 0.017 .. 0.036, so 0.015 .. 0.056 above it; e_m median / e_m at the start
 # 0.14 .. 0.41; min separation 1.96 m in the formation and 1.87 m in the air before it; the hold:
 # 0.12 .. 0.16 m RMS by the estimate (fleet), at most 0.37 m RMS in truth (any vehicle), its
 # height in `ready` at most 0.23 m off the scenario's; every boot started all five in the same
-# control period; 91 .. 114 s of wall time per run.
+# control period; 91 .. 121 s of wall time per run. A ninth boot, at a load of 20-25 (other jobs),
+# stalled the bearing stream 4.6 s and diverged (e_m 0.29): this test needs a machine that is
+# not overloaded, and its failure message says how long the stream stalled.
 E_M_ABOVE_FLOOR = 0.1
 E_M_SHARE = 0.6
+
+
+def _stalled_s(out: Path) -> str:
+    """For a failure message: how long the bearing stream stalled (gaps > 0.1 s) in the
+    formation. 0.5-1.9 s of 30 s in the boots that converged; an overloaded machine (load average
+    20-25 on 2 cores) stalled it 4.6 s in 21 gaps and that boot diverged (e_m 0.29)."""
+    truth = np.load(out / "sta" / "truth.npz")
+    t0 = float(json.loads((out / "sta" / "run.json").read_text())["t0_s"])
+    t = np.asarray(truth["t_s"], dtype=float) - t0
+    dt = np.diff(np.sort(t[(t >= 0.0) & (t <= 30.0)]))
+    return f"bearing stream stalled {dt[dt > 0.1].sum():.2f} s in {int((dt > 0.1).sum())} gaps"
 
 
 def _e_m_at_start(out: Path) -> float:
