@@ -163,14 +163,14 @@ def test_a_short_px4_formation_flies_to_convergence(px4_ci_run: tuple[Path, str,
     assert not [p for p in Path("/proc").iterdir() if p.name.isdigit() and _is_px4(p)]
 
 
-# Eight boots of this test's configuration that the machine kept up with
-# (benchmarks/results/px4-small5-px4-wide.json, load average 8-20 on the 2-core machine), min ..
+# Nine boots of this test's configuration that the machine kept up with
+# (benchmarks/results/px4-small5-px4-wide.json, load average 7-20 on the 2-core machine), min ..
 # max: e_m median over [15, 30] s 0.038 .. 0.084,
 # leader floor 0.017 .. 0.036, so 0.015 .. 0.056 above it; e_m median / e_m at the start
-# 0.14 .. 0.41; min separation 1.96 m in the formation and 1.87 m in the air before it; the hold:
+# 0.13 .. 0.41; min separation 1.85 m in the formation and 1.78 m in the air before it; the hold:
 # 0.12 .. 0.16 m RMS by the estimate (fleet), at most 0.37 m RMS in truth (any vehicle), its
 # height in `ready` at most 0.23 m off the scenario's; every boot started all five in the same
-# control period; 91 .. 121 s of wall time per run. A ninth boot, at a load of 20-25 (other jobs),
+# control period; 85 .. 121 s of wall time per run. A tenth boot, at a load of 20-25 (other jobs),
 # stalled the bearing stream 4.6 s and diverged (e_m 0.29): this test needs a machine that is
 # not overloaded, and its failure message says how long the stream stalled.
 E_M_ABOVE_FLOOR = 0.1
