@@ -97,7 +97,7 @@ def px4_ci_run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Path,
     cmd += ["--autopilot", "px4-sih", "--px4", str(PX4_DIR), "--controller", "sta"]
     cmd += ["--hold-before-start", "10", "--px4-boot-stagger", "2", "--no-lab", "--out", str(out)]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=600, stdin=subprocess.DEVNULL)
-    yield out, r.stderr[-4000:], r.returncode
+    yield out, r.stderr, r.returncode
 
 
 CI_SCENARIO = "small5-px4-wide.yaml"
@@ -114,7 +114,8 @@ def test_a_short_px4_formation_flies_to_convergence(px4_ci_run: tuple[Path, str,
     sensors themselves are PX4's defaults), which takes the EKF's per-boot error from 0.06-0.40 m
     sd to 0.03-0.15 m; and the formation is small5's at 1.5x spacing. The default-EKF small5-px4
     runs are the slow tests below. The tolerances come from the boots measured below the test."""
-    out, log, rc = px4_ci_run
+    out, full_log, rc = px4_ci_run
+    log = full_log[-4000:]
     run = json.loads((out / "sta" / "run.json").read_text())
     summary = json.loads((out / "summary.json").read_text())
     assert run["ok"] and rc == 0, log
@@ -160,17 +161,20 @@ def test_a_short_px4_formation_flies_to_convergence(px4_ci_run: tuple[Path, str,
     assert med <= floor["median"] + E_M_ABOVE_FLOOR, why
     assert med <= E_M_SHARE * em0, why
     assert not s["diverged"], why
-    assert not [p for p in Path("/proc").iterdir() if p.name.isdigit() and _is_px4(p)]
+    # every PX4 this run started is stopped (others' PX4s may run on a shared machine)
+    pids = _px4_pids(full_log)
+    assert len(pids) == 5, full_log[:3000]
+    assert not [pid for pid in pids if _is_px4(Path(f"/proc/{pid}"))], pids
 
 
-# Nine boots of this test's configuration that the machine kept up with
-# (benchmarks/results/px4-small5-px4-wide.json, load average 7-20 on the 2-core machine), min ..
-# max: e_m median over [15, 30] s 0.038 .. 0.084,
-# leader floor 0.017 .. 0.036, so 0.015 .. 0.056 above it; e_m median / e_m at the start
-# 0.13 .. 0.41; min separation 1.85 m in the formation and 1.78 m in the air before it; the hold:
+# Twelve boots of this test's configuration that the machine kept up with
+# (benchmarks/results/px4-small5-px4-wide.json, load average 4-20 on the 2-core machine), min ..
+# max: e_m median over [15, 30] s 0.037 .. 0.084,
+# leader floor 0.011 .. 0.036, so 0.015 .. 0.056 above it; e_m median / e_m at the start
+# 0.13 .. 0.41; min separation 1.85 m in the formation and 1.73 m in the air before it; the hold:
 # 0.12 .. 0.16 m RMS by the estimate (fleet), at most 0.37 m RMS in truth (any vehicle), its
-# height in `ready` at most 0.23 m off the scenario's; every boot started all five in the same
-# control period; 85 .. 121 s of wall time per run. A tenth boot, at a load of 20-25 (other jobs),
+# height in `ready` at most 0.31 m off the scenario's; every boot started all five in the same
+# control period; 79 .. 121 s of wall time per run. A 13th boot, at a load of 20-25 (other jobs),
 # stalled the bearing stream 4.6 s and diverged (e_m 0.29): this test needs a machine that is
 # not overloaded, and its failure message says how long the stream stalled.
 E_M_ABOVE_FLOOR = 0.1
@@ -261,8 +265,10 @@ def test_a_px4_fleet_takes_off_forms_up_holds_and_starts_together(
         # Hold from the fleet's `hold` at the end, or from SIGTERM if that came first
         held = "mode confirmed by the heartbeat (mode AUTO.LOITER" in text
         assert held or "AUTO.LOITER confirmed" in text, text[-2000:]
-    # every PX4 stopped by its PID
-    assert not [p for p in Path("/proc").iterdir() if p.name.isdigit() and _is_px4(p)]
+    # every PX4 stopped by its PID (others' PX4s may run on a shared machine)
+    pids = _px4_pids(log)
+    assert len(pids) == 5, log[:3000]
+    assert not [pid for pid in pids if _is_px4(Path(f"/proc/{pid}"))], pids
 
 
 @NEEDS_PX4
@@ -299,6 +305,12 @@ def test_paper10_flies_on_ten_px4s(tmp_path: Path) -> None:
     assert s["min_separation_m"] >= 0.5, s
     assert s["table_ii"]["median"] <= floor["median"] + 0.1, (s["table_ii"], floor)
     assert not summary["failed"], summary["failed"]
+
+
+def _px4_pids(fleet_log: str) -> list[int]:
+    """The PX4 processes a `fleet run --autopilot px4-sih` started, from the line it prints
+    ("... (PX4 1:40 (pid 25204), 2:41 (pid 25528), ...)")."""
+    return [int(m) for m in re.findall(r"(?:\(PX4 |, )\d+:\d+ \(pid (\d+)\)", fleet_log)]
 
 
 def _is_px4(p: Path) -> bool:
