@@ -1,10 +1,14 @@
 """The product against the real PX4 v1.16 SITL + SIH binary (``PX4_SIH_DIR``, default
 ``../shared/px4``; skipped, with that reason, only where it is missing).
 
-1. A 5-vehicle fleet through ``fleet run --autopilot px4-sih``: every PX4 booted 2 s after the
-   previous one (separate boot clocks), takeoff to the scenario's altitude, form-up, 20 s held
-   at the initial positions before the start, the formation flown on the UTC fleet clock, and
-   at the end SIGTERM → Hold confirmed; every PX4 stopped.
+0. In CI: a short 5-vehicle formation flown to convergence on five PX4s
+   (``configs/small5-px4-wide.yaml``: small5-px4 spread out for GPS-grade estimates, PX4's EKF2
+   told SIH's IMU noise), booted 2 s apart, 10 s held, 30 s of formation (~100 s of wall time).
+1. Slow tests, small5-px4 with PX4's default EKF2: a 5-vehicle fleet through ``fleet run
+   --autopilot px4-sih``, every PX4 booted 2 s after the previous one (separate boot clocks),
+   takeoff to the scenario's altitude, form-up, 20 s held at the initial positions before the
+   start, the formation flown on the UTC fleet clock, and at the end SIGTERM → Hold confirmed;
+   every PX4 stopped.
 2. One vehicle, one companion, bearings published by the test: OFFBOARD confirmed from the
    heartbeat, a foreign system's traffic dropped and counted, and after a SIGKILL of the
    companion PX4's own offboard-loss failsafe.
@@ -86,10 +90,130 @@ def px4_fleet_run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Pa
     yield out, r.stderr + f"\nexit {r.returncode}"
 
 
-# The two small5 tests below are slow (make test-all), not in CI: each PX4 boot draws a new EKF
-# error on simulated GPS, and in 3 of 8 fleet runs this session one such draw broke a bound
-# (a vehicle's estimate hold 0.31 m; a height 0.64 m off; two vehicles 0.46 m apart). Those
-# are PX4's estimator, not the companion, but a CI that fails on them lands nothing.
+@pytest.fixture(scope="module")
+def px4_ci_run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Path, str, int]]:
+    out = tmp_path_factory.mktemp("px4ci") / "run"
+    cmd = [*netns_prefix(), str(BIN / "fleet"), "run", str(ROOT / "configs" / CI_SCENARIO)]
+    cmd += ["--autopilot", "px4-sih", "--px4", str(PX4_DIR), "--controller", "sta"]
+    cmd += ["--hold-before-start", "10", "--px4-boot-stagger", "2", "--no-lab", "--out", str(out)]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=600, stdin=subprocess.DEVNULL)
+    yield out, r.stderr, r.returncode
+
+
+CI_SCENARIO = "small5-px4-wide.yaml"
+
+
+@NEEDS_PX4
+def test_a_short_px4_formation_flies_to_convergence(px4_ci_run: tuple[Path, str, int]) -> None:
+    """Five real PX4s (booted 2 s apart) take off, form up, hold 10 s, fly 30 s of formation on
+    the fleet's clock and converge; nobody comes within the 0.5 m safety radius at any time in
+    the air; at the end Hold is confirmed and every PX4 is stopped.
+
+    The configuration is not PX4's stock EKF: ``conditions/px4-sih-ekf.yaml`` sets EKF2_ACC_NOISE
+    1.0 and EKF2_GYR_NOISE 0.1 (SIH's IMU noise is larger than EKF2's defaults assume; the
+    sensors themselves are PX4's defaults), which takes the EKF's per-boot error from 0.06-0.40 m
+    sd to 0.03-0.15 m; and the formation is small5's at 1.5x spacing. The default-EKF small5-px4
+    runs are the slow tests below. The tolerances come from the boots measured below the test."""
+    out, full_log, rc = px4_ci_run
+    log = full_log[-4000:]
+    run = json.loads((out / "sta" / "run.json").read_text())
+    summary = json.loads((out / "summary.json").read_text())
+    assert run["ok"] and rc == 0, log
+    assert summary["autopilot"] == "px4-sih" and summary["complete"], log
+    # the safety radius holds in the air before the start (takeoff, form-up, hold) and in the
+    # formation: nothing in `failed`, and both minima checked by number
+    assert not summary["failed"], (summary["failed"], _stalled_s(out))
+    s, floor = summary["sta"], summary["leader_floor"]["sta"]
+    hold = summary["stack"]["sta"]["hold"]
+    assert s["min_separation_m"] >= 0.5 and hold["min_separation_m"] >= 0.5, (s, hold)
+    truth = np.load(out / "sta" / "truth.npz")
+    ids, tt = list(truth["ids"]), truth["t_s"]
+    initial_z = {1: 4.0, 2: 4.0, 3: 4.3, 4: 3.4, 5: 2.2}
+    for vid in (1, 2, 3, 4, 5):
+        cols, meta = load_record(out / "sta" / f"companion-{vid}.npz")
+        names = {int(k): v for k, v in meta["phase_names"].items()}
+        phases = [names[int(p)] for p in cols["phase"]]
+        for want in ("takeoff", "form_up", "ready", "formation"):
+            assert want in phases, (vid, sorted(set(phases)))
+        # took off to the scenario's altitude: in `ready`, SIH's truth within 0.5 m of it
+        ready = np.array([p == "ready" for p in phases])
+        in_ready = (tt >= cols["t_s"][ready][0]) & (tt <= cols["t_s"][ready][-1])
+        z = float(np.median(truth["pos_enu_m"][in_ready, ids.index(vid), 2]))
+        assert abs(z - initial_z[vid]) < 0.5, (vid, z)
+        text = (out / "sta" / "logs" / f"companion-{vid}.log").read_text()
+        assert "mode confirmed by the heartbeat (mode OFFBOARD" in text
+        held = "mode confirmed by the heartbeat (mode AUTO.LOITER" in text
+        assert held or "AUTO.LOITER confirmed" in text, text[-2000:]
+    # held at the initial positions: the issue's 0.3 m in PX4's estimate, 0.5 m in SIH's truth
+    assert hold["held_s"] >= 8.0 and hold["est_rms_m"] <= 0.3, hold
+    for vid, h in hold["vehicles"].items():
+        assert h["truth_rms_m"] <= 0.5, (vid, h)
+    # started together on the fleet's clock although every PX4 has its own boot clock: within
+    # one control period (20 ms) of each other. The first formation sample is 5-26 ms after t0,
+    # once 195 ms for all five alike (the shared bearing stream stalled at a load of 16)
+    lag = hold["start_lag_s"]
+    assert lag[1] - lag[0] <= 0.02 + 1e-9 and 0.0 <= lag[0] <= 0.5, hold
+    # converged: e_m fell from its start to within E_M_ABOVE_FLOOR of the leader floor (the
+    # e_m the leaders' true geometry allows), and below E_M_SHARE of where it started
+    em0 = _e_m_at_start(out)
+    med = s["table_ii"]["median"]
+    why = (s["table_ii"], floor, em0, _stalled_s(out))
+    assert med <= floor["median"] + E_M_ABOVE_FLOOR, why
+    assert med <= E_M_SHARE * em0, why
+    assert not s["diverged"], why
+    # every PX4 this run started is stopped (others' PX4s may run on a shared machine)
+    pids = _px4_pids(full_log)
+    assert len(pids) == 5, full_log[:3000]
+    assert not [pid for pid in pids if _is_px4(Path(f"/proc/{pid}"))], pids
+
+
+# Twelve boots of this test's configuration that the machine kept up with
+# (benchmarks/results/px4-small5-px4-wide.json, load average 4-20 on the 2-core machine), min ..
+# max: e_m median over [15, 30] s 0.037 .. 0.084,
+# leader floor 0.011 .. 0.036, so 0.015 .. 0.056 above it; e_m median / e_m at the start
+# 0.13 .. 0.41; min separation 1.85 m in the formation and 1.73 m in the air before it; the hold:
+# 0.12 .. 0.16 m RMS by the estimate (fleet), at most 0.37 m RMS in truth (any vehicle), its
+# height in `ready` at most 0.31 m off the scenario's; every boot started all five in the same
+# control period; 79 .. 121 s of wall time per run. A 13th boot, at a load of 20-25 (other jobs),
+# stalled the bearing stream 4.6 s and diverged (e_m 0.29): this test needs a machine that is
+# not overloaded, and its failure message says how long the stream stalled.
+E_M_ABOVE_FLOOR = 0.1
+E_M_SHARE = 0.6
+
+
+def _stalled_s(out: Path) -> str:
+    """For a failure message: how long the bearing stream stalled (gaps > 0.1 s) in the
+    formation. 0.5-1.9 s of 30 s in the boots that converged; an overloaded machine (load average
+    20-25 on 2 cores) stalled it 4.6 s in 21 gaps and that boot diverged (e_m 0.29)."""
+    truth = np.load(out / "sta" / "truth.npz")
+    t0 = float(json.loads((out / "sta" / "run.json").read_text())["t0_s"])
+    t = np.asarray(truth["t_s"], dtype=float) - t0
+    dt = np.diff(np.sort(t[(t >= 0.0) & (t <= 30.0)]))
+    return f"bearing stream stalled {dt[dt > 0.1].sum():.2f} s in {int((dt > 0.1).sum())} gaps"
+
+
+def _e_m_at_start(out: Path) -> float:
+    """Median e_m over the first second of the formation (SIH truth)."""
+    from fleet.metrics import e_m_series
+    from formation.scenario import load_scenario
+
+    sc = load_scenario(out / "scenario.yaml")
+    truth = np.load(out / "sta" / "truth.npz")
+    t0 = float(json.loads((out / "sta" / "run.json").read_text())["t0_s"])
+    ids = [int(i) for i in truth["ids"]]
+    t = np.asarray(truth["t_s"], dtype=float) - t0
+    pos = np.asarray(truth["pos_enu_m"], dtype=float)[:, [ids.index(i) for i in sc.ids]]
+    em = e_m_series(pos, sc.row_edges(), sc.desired_edge_bearings(), len(sc.follower_ids))
+    return float(np.median(em[(t >= 0.0) & (t <= 1.0)]))
+
+
+# The two small5 tests below are slow (make test-all), not in CI: they fly small5-px4 with
+# PX4's default EKF2, which over-trusts SIH's noisy IMU and dead-reckons a new error every boot
+# (docs/px4-observations.md (n)); in 3 of 8 fleet runs one such draw broke a bound (a vehicle's
+# estimate hold 0.31 m; a height 0.64 m off; two vehicles 0.46 m apart), and of 4 boots since
+# 3 failed (all "diverged"; 0.33 m close in the hold, vehicles 1 and 5 of small5-px4's 1.36 m,
+# now a failure of the run; 0.38 m close in the formation). The CI test above flies the
+# configuration that passed every boot (benchmarks/results/px4-small5-px4-*.json).
 @NEEDS_PX4
 @pytest.mark.slow
 def test_a_px4_fleet_takes_off_forms_up_holds_and_starts_together(
@@ -141,8 +265,10 @@ def test_a_px4_fleet_takes_off_forms_up_holds_and_starts_together(
         # Hold from the fleet's `hold` at the end, or from SIGTERM if that came first
         held = "mode confirmed by the heartbeat (mode AUTO.LOITER" in text
         assert held or "AUTO.LOITER confirmed" in text, text[-2000:]
-    # every PX4 stopped by its PID
-    assert not [p for p in Path("/proc").iterdir() if p.name.isdigit() and _is_px4(p)]
+    # every PX4 stopped by its PID (others' PX4s may run on a shared machine)
+    pids = _px4_pids(log)
+    assert len(pids) == 5, log[:3000]
+    assert not [pid for pid in pids if _is_px4(Path(f"/proc/{pid}"))], pids
 
 
 @NEEDS_PX4
@@ -179,6 +305,12 @@ def test_paper10_flies_on_ten_px4s(tmp_path: Path) -> None:
     assert s["min_separation_m"] >= 0.5, s
     assert s["table_ii"]["median"] <= floor["median"] + 0.1, (s["table_ii"], floor)
     assert not summary["failed"], summary["failed"]
+
+
+def _px4_pids(fleet_log: str) -> list[int]:
+    """The PX4 processes a `fleet run --autopilot px4-sih` started, from the line it prints
+    ("... (PX4 1:40 (pid 25204), 2:41 (pid 25528), ...)")."""
+    return [int(m) for m in re.findall(r"(?:\(PX4 |, )\d+:\d+ \(pid (\d+)\)", fleet_log)]
 
 
 def _is_px4(p: Path) -> bool:
