@@ -28,12 +28,14 @@ from typing import Any
 
 import yaml
 
+from companion.record import consolidate_record
 from fleet.broker import BrokerAddress
 from fleet.launch_core import Finish, LaunchCore, Publish, Say, Timeouts
 from fleet.outcome import FlightStatus, flight_status
 from fleet.procs import Crash, Supervisor, describe_exit
 from fleet.px4 import Px4StartError
 from formation.errors import ConfigError
+from formation.mqtt import no_delay
 from formation.scenario import Scenario
 
 
@@ -394,6 +396,7 @@ async def fly_once(
             )
         ident = f"fleet-launcher-{paths.controller}-{id(core)}"
         async with aiomqtt.Client(**broker.client_kwargs(), identifier=ident) as client:
+            no_delay(client)  # commands leave at once (formation.mqtt.no_delay)
             # a previous flight's retained statuses must not count as "ready": clear them first
             await _clear_retained(client, sc)
             await client.subscribe(f"swarm/{sc.fleet}/+/status", qos=1)
@@ -521,6 +524,10 @@ async def fly_once(
     for name, rc in exit_codes.items():
         if not expected_stop(rc) and name not in {c.name for c in crashes}:
             problems.append(f"{name} ended with {describe_exit(rc)}")
+    for vid in sc.ids:  # a companion that did not exit cleanly left its record in segments
+        with contextlib.suppress(OSError, ValueError, KeyError):
+            if consolidate_record(paths.companion(vid)):
+                say(f"[{paths.controller}] companion {vid}: record joined from its segments")
     if not paths.truth.exists():
         problems.append(f"no ground truth written at {paths.truth}")
     fin = core.finish or Finish(False, core._failure or "aborted")

@@ -10,6 +10,10 @@ Per sim tick (1 ms): bearing frames are measured at ``rates.sensing_hz`` (and th
 a row), frames whose latency has elapsed are published, ``shim/status`` at ~2 Hz, then every
 vehicle steps its physics and emits its due telemetry. In lockstep the loop holds after
 publishing a frame until every armed OFFBOARD vehicle has answered it (``clock.SimClock``).
+
+A partition (``ShimOptions.vehicles``, ``sitl-shim --vehicles``) runs only its own agents; at
+each frame it publishes its boundary vehicles' truth and measures with the other partitions'
+truth, read by a client of its own (``sitl_shim.partition``, ``sitl_shim.truth_feed``).
 """
 
 from __future__ import annotations
@@ -29,14 +33,16 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from formation.errors import ConfigError
-from formation.mqtt import BrokerSpec, is_refusal, refusal_text
+from formation.mqtt import BrokerSpec, is_refusal, no_delay, refusal_text
 from formation.rotations import dcm_from_euler
 from formation.scenario import Agent, Scenario
 from sitl_shim.clock import SimClock, missing_answers
 from sitl_shim.disturbances import disturbances_for
+from sitl_shim.partition import Partition, RemoteTruth, TruthMessage, boundary, encode_truth
 from sitl_shim.record import GroundTruth, write_npz_atomic
 from sitl_shim.sensors import BearingSensors, encode_frame
 from sitl_shim.signing import SignatureCheck
+from sitl_shim.truth_feed import TruthFeed
 from sitl_shim.udp import MavlinkCodec, MavlinkUdpEndpoint
 
 log = logging.getLogger("sitl_shim")
@@ -123,6 +129,10 @@ class ShimOptions:
     max_batch_ticks: int = 50  # physics ticks between two looks at the sockets ...
     max_batch_wall_s: float = 0.002  # ... or this much wall time (asyncio reads one datagram
     # per socket per loop iteration, so the loop must come round often)
+    vehicles: tuple[int, ...] | None = None  # a partition (sitl-shim --vehicles): simulate
+    # only these agents; their neighbours' truth comes from the other partitions over MQTT
+    # (sitl_shim.partition); None: every agent of the world
+    truth_max_age_s: float = 0.1  # a remote neighbour's truth older than this gives no bearing
 
 
 @dataclass
@@ -189,6 +199,7 @@ class MqttPublisher:
                     keepalive=5,
                     timeout=2.0,
                 ) as client:
+                    no_delay(client)  # each frame leaves at once (formation.mqtt.no_delay)
                     # a batch holds one frame per vehicle: not a "concerning" backlog
                     client.pending_calls_threshold = 1000
                     self.connected = True
@@ -250,6 +261,9 @@ class Shim:
             )
         if o.clock == "utc" and o.speed != 1.0:
             raise ConfigError("--clock", f"utc needs --speed 1 (real time), got {o.speed:g}")
+        self.partition = None if o.vehicles is None else Partition(tuple(sorted(o.vehicles)))
+        if self.partition is not None:
+            _check_partition(self.partition, world, o)
         self.boot_offsets_s = world.autopilot_clocks.offsets(world.ids, world.seed)
         if o.lockstep and any(self.boot_offsets_s.values()):
             raise ConfigError(
@@ -264,8 +278,15 @@ class Shim:
             wall0_s=time.monotonic(),
         )
         factory = vehicle_factory or default_vehicle_factory
-        self.ids = world.ids
-        self.vehicles: dict[int, VehicleLike] = {a.id: factory(world, a) for a in world.agents}
+        p = self.partition
+        self.agents = [a for a in world.agents if p is None or p.owns(a.id)]
+        self.ids = tuple(a.id for a in self.agents)
+        self.vehicles: dict[int, VehicleLike] = {a.id: factory(world, a) for a in self.agents}
+        graph = {i: world.neighbours(i) for i in world.ids}
+        # a partition: the others' truth, and which of ours they need (sitl_shim.partition)
+        self.remote = None if p is None else RemoteTruth(p.ids, graph, o.truth_max_age_s)
+        self.boundary = () if p is None else boundary(p.ids, graph)
+        self._truth_seq = 0
         self.sensors = BearingSensors(
             world.sensors,
             {i: world.neighbours(i) for i in self.ids},
@@ -274,9 +295,10 @@ class Shim:
         )
         self.record = GroundTruth(self.ids, self._meta())
         self.endpoints: dict[int, MavlinkUdpEndpoint] = {}
-        self.mqtt = MqttPublisher(
-            o.broker_host, o.broker_port, f"sitl-shim-{world.fleet}", spec=o.broker
-        )
+        # one client id per partition: MQTT hands a reused id's session to the newcomer
+        ident = f"sitl-shim-{world.fleet}" + ("" if p is None else f"-{p.label}")
+        self.mqtt = MqttPublisher(o.broker_host, o.broker_port, ident, spec=o.broker)
+        self.truth_feed: TruthFeed | None = None  # a partition's reader (started by run)
         self.ready = asyncio.Event()
         self._wake = asyncio.Event()
         self._frame_index = 0
@@ -313,6 +335,7 @@ class Shim:
             "sensing_hz": w.rates.sensing_hz,
             "roles": {str(a.id): a.role for a in w.agents},
             "sensors": w.sensors.model_dump(),
+            **({} if self.partition is None else {"partition": self.partition.label}),
         }
 
     # -- lifecycle --------------------------------------------------------------------------
@@ -322,9 +345,9 @@ class Shim:
         wall0 = time.monotonic()
         mqtt_task: asyncio.Task[None] | None = None
         try:
-            top = max(a.instance for a in self.world.agents)
+            top = max(a.instance for a in self.world.agents)  # the world's: partitions agree
             off = local_offset(top)
-            for a in self.world.agents:
+            for a in self.agents:
                 local = (o.host, o.base_port + off + a.instance)
                 remote = (o.host, o.base_port + a.instance)
                 keys = o.signing_keys or {}
@@ -335,12 +358,22 @@ class Shim:
                 self.endpoints[a.id].follow_peer = o.follow_peer
             if o.mqtt:
                 mqtt_task = asyncio.create_task(self.mqtt.run(), name="sitl-shim-mqtt")
+                if self.remote is not None:
+                    self.truth_feed = TruthFeed(
+                        self.mqtt.spec,
+                        f"{self.mqtt.identifier}-truth",
+                        f"swarm/{self.world.fleet}/shim/truth/+",
+                        self._on_truth,
+                        asyncio.get_running_loop(),
+                    )
+                    self.truth_feed.start()
             self.clock.reanchor(time.monotonic())
             self.ready.set()
             log.info(
-                "%d vehicles up (fleet %s, %s, %s), UDP %d..%d -> %d..%d",
+                "%d vehicles up (fleet %s%s, %s, %s), UDP %d..%d -> %d..%d",
                 len(self.ids),
                 self.world.fleet,
+                "" if self.partition is None else f", partition {self.partition.label}",
                 self.world.dynamics.kind,
                 "lockstep" if o.lockstep else f"realtime x{o.speed:g}",
                 o.base_port + off,
@@ -356,6 +389,8 @@ class Shim:
             self._write_record()
             for ep in self.endpoints.values():
                 ep.close()
+            if self.truth_feed is not None:
+                await asyncio.to_thread(self.truth_feed.stop)
             if mqtt_task is not None:
                 # give queued frames a moment to leave, then stop
                 deadline = time.monotonic() + 0.5
@@ -476,7 +511,12 @@ class Shim:
                 else None
             )
             positions = {i: np.asarray(s.pos_enu_m) for i, s in snaps.items()}
-            self.sensors.measure(fleet_ms, positions, att)
+            if self.remote is not None:
+                self._publish_truth(fleet_ms, snaps)
+                positions.update(self.remote.positions(fleet_ms))
+            frames = self.sensors.measure(fleet_ms, positions, att)
+            if self.remote is not None:
+                self.remote.count_bearings(fr.bearings for fr in frames)
             t_fleet = fleet_ms / 1000.0 if self.options.clock == "utc" else None
             self.record.append(tick / 1000.0, [snaps[i] for i in self.ids], t_fleet)
             self._frame_index += 1
@@ -498,6 +538,27 @@ class Shim:
             self.clock.hold(published_ms, time.monotonic())
             return True
         return False
+
+    def _on_truth(self, topic: str, payload: bytes) -> None:
+        if self.remote is not None and not topic.endswith(f"/{self.partition_label}"):
+            self.remote.on_payload(payload)
+
+    @property
+    def partition_label(self) -> str:
+        return "" if self.partition is None else self.partition.label
+
+    def _publish_truth(self, fleet_ms: int, snaps: Mapping[int, Any]) -> None:
+        """Our vehicles that other partitions measure: position and velocity at ``fleet_ms``."""
+        if not self.boundary:
+            return
+        self._truth_seq += 1
+        truth = {}
+        for i in self.boundary:
+            (x, y, z), (vx, vy, vz) = snaps[i].pos_enu_m, snaps[i].vel_enu_m_s
+            truth[i] = (float(x), float(y), float(z), float(vx), float(vy), float(vz))
+        msg = TruthMessage(self.partition_label, self._truth_seq, fleet_ms, truth)
+        topic = f"swarm/{self.world.fleet}/shim/truth/{self.partition_label}"
+        self.mqtt.publish(topic, encode_truth(msg))
 
     def _fleet_ms(self, tick: int) -> int:
         """The fleet clock [ms] at sim tick ``tick``: the tick itself (sim), or the system's UTC
@@ -556,6 +617,9 @@ class Shim:
                 for i, s in snaps.items()
             },
         }
+        if self.remote is not None:  # a partition: consumers merge statuses by vehicle id
+            doc["partition"] = self.partition_label
+            doc["remote"] = self.remote.stats.summary()
         signing = {
             str(i): dict(ep.codec.signing.rejected)
             for i, ep in self.endpoints.items()
@@ -605,6 +669,26 @@ class Shim:
                 log.error("cannot write the record %s: %s", path, exc)
 
         self._write_task = asyncio.create_task(write())
+
+
+def _check_partition(p: Partition, world: Scenario, o: ShimOptions) -> None:
+    """A partition runs in real time on the UTC fleet clock, which separate processes share."""
+    if not p.ids or any(i not in world.ids for i in p.ids):
+        raise ConfigError("--vehicles", f"must name agents of the scenario, got {p.label!r}")
+    if o.lockstep:
+        raise ConfigError(
+            "--vehicles",
+            "a partition cannot run --lockstep: separate shim processes share no sim clock "
+            "(and no lockstep gate); run each with --realtime --clock utc",
+        )
+    if o.clock != "utc":
+        raise ConfigError(
+            "--vehicles",
+            "partitions stamp their truth on a clock they share: run each with --clock utc "
+            "(and the companions with --clock utc)",
+        )
+    if o.truth_max_age_s <= 0:
+        raise ConfigError("--truth-max-age", f"must be > 0, got {o.truth_max_age_s!r}")
 
 
 async def run_shim(
