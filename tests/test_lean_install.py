@@ -1,5 +1,6 @@
 """What goes on a vehicle stays lean: the companion's install needs numpy, pyyaml, pydantic,
-pymavlink, aiomqtt and pyserial-asyncio only; plotting (matplotlib) and the embedded broker
+pymavlink, aiomqtt (and its paho-mqtt, which the shim also uses directly) and pyserial-asyncio
+only; plotting (matplotlib) and the embedded broker
 (amqtt) are the ``[fleet]`` extra, and importing and starting the companion loads neither."""
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ import pytest
 from tests.helpers import SMALL5, free_udp_port
 
 FLEET_ONLY = ("matplotlib", "amqtt")
-LEAN = {"numpy", "pyyaml", "pydantic", "pymavlink", "aiomqtt", "pyserial-asyncio"}
+LEAN = {"numpy", "pyyaml", "pydantic", "pymavlink", "aiomqtt", "paho-mqtt", "pyserial-asyncio"}
 
 
 def _name(req: str) -> str:
