@@ -252,6 +252,11 @@ class CompanionApp:
             topic, payload, retain = await self._mqtt_q.get()
             await client.publish(topic, payload, qos=1 if retain else 0, retain=retain)
 
+    @property
+    def stuck(self) -> bool:
+        """A task did not stop within ``STOP_TASKS_TIMEOUT_S`` of its cancellation on exit."""
+        return self._stuck
+
     # -- lifecycle -------------------------------------------------------------------------
     def request_stop(self, reason: str = "signal") -> None:
         """First call: start the handover (Hold/Land) and exit; second call: exit now."""
@@ -340,7 +345,7 @@ class CompanionApp:
         await asyncio.sleep(0.05)
 
 
-async def run_companion(
+async def open_companion(
     sc: Scenario,
     cfg: CompanionConfig,
     mavlink_url: str,
@@ -348,8 +353,8 @@ async def run_companion(
     record_path: Path | None = None,
     signing: tuple[MavlinkSigning, TimestampFile] | None = None,
     status_file: Path | None = None,
-) -> int:
-    """Open the link and run until signalled (the CLI's body)."""
+) -> CompanionApp:
+    """Open the link and build the companion (``LinkError`` if the link cannot be opened)."""
     link = await open_stream(mavlink_url)
     local = link.get_extra_info("local")
     log.info(
@@ -368,7 +373,7 @@ async def run_companion(
     )
     if signing is not None:
         log.info("MAVLink 2 signing on (timestamps reserved in %s)", signing[1].path)
-    app = CompanionApp(
+    return CompanionApp(
         CompanionCore(
             sc,
             cfg,
@@ -382,7 +387,20 @@ async def run_companion(
         timestamp_file=None if signing is None else signing[1],
         status_file=status_file,
     )
+
+
+async def run_companion(
+    sc: Scenario,
+    cfg: CompanionConfig,
+    mavlink_url: str,
+    broker: BrokerAddress | None,
+    record_path: Path | None = None,
+    signing: tuple[MavlinkSigning, TimestampFile] | None = None,
+    status_file: Path | None = None,
+) -> int:
+    """Open the link and run until signalled (the CLI's body)."""
+    app = await open_companion(sc, cfg, mavlink_url, broker, record_path, signing, status_file)
     return await app.run()
 
 
-__all__ = ["BrokerAddress", "CompanionApp", "run_companion"]
+__all__ = ["BrokerAddress", "CompanionApp", "open_companion", "run_companion"]

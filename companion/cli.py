@@ -8,19 +8,22 @@ import logging
 import os
 import sys
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 from companion.app import run_companion
-from companion.config import companion_config
-from companion.signing import open_signing
+from companion.config import CompanionConfig, companion_config
+from companion.mavlink_codec import MavlinkSigning
+from companion.signing import TimestampFile, open_signing
 from companion.transport import LinkError, parse_link_url
 from formation.errors import ConfigError
 from formation.mqtt import (
+    BrokerSpec,
     add_broker_arguments,
     broker_from_args,
     credentials_too_open,
 )
-from formation.scenario import load_scenario
+from formation.scenario import Scenario, load_scenario
 from formation.signing import key_too_open
 
 DESCRIPTION = """\
@@ -177,52 +180,85 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv: Sequence[str] | None = None) -> int:
+@dataclass(frozen=True)
+class CompanionLaunch:
+    """One companion as its command line asks for it: what ``run_companion`` takes."""
+
+    sc: Scenario
+    cfg: CompanionConfig
+    mavlink_url: str
+    broker: BrokerSpec
+    record: Path | None
+    signing: tuple[MavlinkSigning, TimestampFile] | None
+    status_file: Path | None
+    verbose: bool
+
+
+def parse_companion(argv: Sequence[str] | None = None) -> CompanionLaunch:
+    """The command line → a ``CompanionLaunch`` (``ConfigError`` on a usage or configuration
+    error; argparse's own errors exit 2). ``companion`` and ``companion-host`` (several
+    companions in one simulation process) both start companions through this."""
     args = build_parser().parse_args(argv)
+    sc = load_scenario(args.scenario, args.set)
+    cfg = companion_config(
+        sc,
+        args.agent_id,
+        drive=args.drive,
+        controller=args.controller,
+        takeoff=args.takeoff,
+        exit_action=args.exit_action,
+        clock=args.clock,
+        autopilot_sysid=args.autopilot_sysid,
+        join_armed=args.armed_at_start == "join",
+    )
+    url = args.mavlink or f"udpin://127.0.0.1:{14540 + args.agent_id - 1}"
+    try:
+        parse_link_url(url)
+    except ValueError as exc:
+        raise ConfigError("--mavlink", str(exc)) from None
+    broker = broker_from_args(args)
+    broker.ssl_context()  # a bad certificate file is a usage error, now
+    if args.mqtt_credentials is not None and credentials_too_open(args.mqtt_credentials):
+        logging.getLogger("companion").warning(
+            "%s is readable by other users: chmod 600 it", args.mqtt_credentials
+        )
+    signing = None
+    if args.mavlink_key is not None:
+        if key_too_open(args.mavlink_key):
+            logging.getLogger("companion").warning(
+                "%s is readable by other users: chmod 600 it", args.mavlink_key
+            )
+        signing = open_signing(args.mavlink_key, args.mavlink_timestamp)
+    elif args.mavlink_timestamp is not None:
+        raise ConfigError("--mavlink-timestamp", "needs --mavlink-key")
+    return CompanionLaunch(
+        sc, cfg, url, broker, args.record, signing, args.status_file, bool(args.verbose)
+    )
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args, _ = build_parser().parse_known_args(argv)  # --id and -v for the log format
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.INFO,
         format=f"%(asctime)s companion[{args.agent_id}] %(levelname)s %(message)s",
         stream=sys.stderr,
     )
     try:
-        sc = load_scenario(args.scenario, args.set)
-        cfg = companion_config(
-            sc,
-            args.agent_id,
-            drive=args.drive,
-            controller=args.controller,
-            takeoff=args.takeoff,
-            exit_action=args.exit_action,
-            clock=args.clock,
-            autopilot_sysid=args.autopilot_sysid,
-            join_armed=args.armed_at_start == "join",
-        )
-        url = args.mavlink or f"udpin://127.0.0.1:{14540 + args.agent_id - 1}"
-        try:
-            parse_link_url(url)
-        except ValueError as exc:
-            raise ConfigError("--mavlink", str(exc)) from None
-        broker = broker_from_args(args)
-        broker.ssl_context()  # a bad certificate file is a usage error, now
-        if args.mqtt_credentials is not None and credentials_too_open(args.mqtt_credentials):
-            logging.getLogger("companion").warning(
-                "%s is readable by other users: chmod 600 it", args.mqtt_credentials
-            )
-        signing = None
-        if args.mavlink_key is not None:
-            if key_too_open(args.mavlink_key):
-                logging.getLogger("companion").warning(
-                    "%s is readable by other users: chmod 600 it", args.mavlink_key
-                )
-            signing = open_signing(args.mavlink_key, args.mavlink_timestamp)
-        elif args.mavlink_timestamp is not None:
-            raise ConfigError("--mavlink-timestamp", "needs --mavlink-key")
+        launch = parse_companion(argv)
     except ConfigError as exc:
         print(f"companion: error: {exc}", file=sys.stderr)
         return 2
     try:
         return asyncio.run(
-            run_companion(sc, cfg, url, broker, args.record, signing, args.status_file)
+            run_companion(
+                launch.sc,
+                launch.cfg,
+                launch.mavlink_url,
+                launch.broker,
+                launch.record,
+                launch.signing,
+                launch.status_file,
+            )
         )
     except LinkError as exc:
         print(f"companion: error: {exc}", file=sys.stderr)

@@ -121,12 +121,14 @@ class Programs:
 
     shim: tuple[str, ...] = ()
     companion: tuple[str, ...] = ()
+    companion_host: tuple[str, ...] = ()  # several companions per process (simulation only)
 
     @staticmethod
     def default() -> Programs:
         return Programs(
             tuple(_console("sitl-shim", "sitl_shim.cli")),
             tuple(_console("companion", "companion.cli")),
+            tuple(_console("companion-host", "companion.host")),
         )
 
 
@@ -160,8 +162,48 @@ def companion_argv(
     prog: Sequence[str] = (),
 ) -> list[str]:
     prog = prog or _console("companion", "companion.cli")
+    return [*prog, *companion_args(vid, scenario_path, broker, paths, extra)]
+
+
+def host_argv(groups: Sequence[Sequence[str]], prog: Sequence[str] = ()) -> list[str]:
+    """``companion-host -- ARGS -- ARGS ...``: one group of ``companion`` arguments each
+    (``companion_args``), run as companions in one process (``companion.host``)."""
+    prog = prog or _console("companion-host", "companion.host")
+    return [*prog, *(a for g in groups for a in ("--", *g))]
+
+
+def process_groups(ids: Sequence[int], per_process: int) -> list[list[int]]:
+    """The vehicles of each companion process, in id order: one each (``per_process`` 1, what
+    a vehicle runs), else up to ``per_process`` together (``companion-host``), the processes
+    as even as possible (30 by 16: 15 + 15, not 16 + 14)."""
+    if per_process < 1:
+        raise ValueError(f"per_process: must be >= 1, got {per_process}")
+    n = len(ids)
+    k = -(-n // per_process)  # processes
+    sizes = [n // k + (1 if j < n % k else 0) for j in range(k)]
+    out, at = [], 0
+    for size in sizes:
+        out.append(list(ids[at : at + size]))
+        at += size
+    return out
+
+
+def process_name(group: Sequence[int], hosted: bool) -> str:
+    """``companion-3`` (its own process), ``companions-1-15`` (a ``companion-host``)."""
+    if not hosted:
+        return f"companion-{group[0]}"
+    return f"companions-{group[0]}-{group[-1]}" if len(group) > 1 else f"companions-{group[0]}"
+
+
+def companion_args(
+    vid: int,
+    scenario_path: Path,
+    broker: BrokerAddress,
+    paths: RunPaths,
+    extra: Sequence[str] = (),
+) -> list[str]:
+    """The ``companion`` arguments of vehicle ``vid`` in a flight."""
     return [
-        *prog,
         "--id",
         str(vid),
         "--scenario",
@@ -343,6 +385,9 @@ class FlightOptions:
     companion_extra: tuple[str, ...] = ()
     companion_extra_of: Mapping[int, tuple[str, ...]] = field(default_factory=dict)  # by id
     programs: Programs | None = None  # None: Programs.default()
+    # simulation only: up to this many companions share one process (``companion-host``); 1 =
+    # one ``companion`` process per vehicle, as on the vehicles (default)
+    companions_per_process: int = 1
 
 
 async def fly_once(
@@ -371,7 +416,7 @@ async def fly_once(
     problems: list[str] = []
     crashes: list[Crash] = []
     exit_codes: dict[str, int] = {}
-    companions = [f"companion-{vid}" for vid in sc.ids]
+    companions: list[str] = []  # the companion processes' names, as started
     px4s: dict[int, Any] = {}
     try:
         if flight.px4_dir is not None:  # the autopilots first: they boot for ~5-10 s
@@ -447,22 +492,36 @@ async def fly_once(
                 lambda: core.shim_t_s is not None or shim.returncode is not None, STAGGER_TIMEOUT_S
             )
             comp_extra = list(options.companion_extra)
-            for vid, name in zip(sc.ids, companions, strict=True):
-                link = [*links[vid], *options.companion_extra_of.get(vid, ())]
-                child = sup.spawn(
-                    name,
-                    companion_argv(
-                        vid, scenario_path, broker, paths, [*link, *comp_extra], progs.companion
-                    ),
-                    paths.logs / f"{name}.log",
-                )
+            hosted = options.companions_per_process > 1
+            for group in process_groups(sc.ids, options.companions_per_process):
+                name = process_name(group, hosted)
+                argvs = [
+                    companion_args(
+                        vid,
+                        scenario_path,
+                        broker,
+                        paths,
+                        [*links[vid], *options.companion_extra_of.get(vid, ()), *comp_extra],
+                    )
+                    for vid in group
+                ]
+                if hosted:
+                    argv = host_argv(argvs, progs.companion_host)
+                else:
+                    prog = progs.companion or _console("companion", "companion.cli")
+                    argv = [*prog, *argvs[0]]
+                child = sup.spawn(name, argv, paths.logs / f"{name}.log")
+                companions.append(name)
                 await until(
-                    lambda v=vid, c=child: (
-                        core.vehicles[v].state != "unknown" or c.returncode is not None
+                    lambda g=group, c=child: (
+                        all(core.vehicles[v].state != "unknown" for v in g)
+                        or c.returncode is not None
                     ),
-                    STAGGER_TIMEOUT_S,
+                    STAGGER_TIMEOUT_S * len(group),
                 )
-            say(f"[{paths.controller}] {len(companions)} companions started; waiting for 'ready'")
+            k = len(companions)
+            what = f" in {k} process{'es' if k > 1 else ''}" if k != sc.n else ""
+            say(f"[{paths.controller}] {sc.n} companions started{what}; waiting for 'ready'")
 
             try:
                 while core.finish is None:

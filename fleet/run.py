@@ -166,6 +166,15 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
         help="with --autopilot px4-sih: boot the instances S seconds apart, so that each has its "
         "own boot clock (the fleet's UTC clock must still start them together; default 0)",
     )
+    parser.add_argument(
+        "--companions-per-process",
+        type=int,
+        default=1,
+        metavar="N",
+        help="simulation only: run up to N companions in one process (companion-host: the same "
+        "companion code, each with its own MAVLink port, MQTT session and record) to fly more "
+        "vehicles on one computer; default 1, one companion process per vehicle as on vehicles",
+    )
     parser.add_argument("--no-report", action="store_true", help="do not build the report")
     parser.add_argument(
         "--no-lab", action="store_true", help="report without the in-process lab comparison"
@@ -199,6 +208,10 @@ def run_command(args: argparse.Namespace) -> int:
             ]
     elif args.px4:
         raise ConfigError("--px4", "only with --autopilot px4-sih")
+    if args.companions_per_process < 1:
+        raise ConfigError(
+            "--companions-per-process", f"must be >= 1, got {args.companions_per_process}"
+        )
     if args.lockstep is None:
         args.lockstep = True
     sc = load_scenario(args.scenario, args.overrides, conditions=args.conditions)
@@ -231,6 +244,7 @@ def run_command(args: argparse.Namespace) -> int:
             hold_before_start_s=float(args.hold_before_start),
             px4_boot_stagger_s=float(args.px4_boot_stagger),
             local_broker=str(args.local_broker),
+            companions_per_process=int(args.companions_per_process),
         )
     )
 
@@ -319,6 +333,7 @@ async def _run_all(
     hold_before_start_s: float = 0.0,
     px4_boot_stagger_s: float = 0.0,
     local_broker: str = "auto",
+    companions_per_process: int = 1,
 ) -> int:
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
@@ -369,7 +384,12 @@ async def _run_all(
                     hold_before_start_s,
                     px4_boot_stagger_s,
                 ),
-                FlightOptions(timeouts, shim_extra=sec.shim, companion_extra_of=sec.companion),
+                FlightOptions(
+                    timeouts,
+                    shim_extra=sec.shim,
+                    companion_extra_of=sec.companion,
+                    companions_per_process=companions_per_process,
+                ),
                 stop_event=stop,
             )
             outcomes.append(res)
