@@ -179,3 +179,17 @@ def test_ctrl_c_in_host_mode_holds_and_stops_everything(tmp_path: Path) -> None:
     for vid in (1, 2, 3, 4, 5):
         assert (out / "sta" / f"companion-{vid}.npz").exists()
         assert f"companion[{vid}] INFO exit:" in log, log[-2000:]
+
+
+def test_ring30_is_the_generator_output_and_rigid() -> None:
+    from formation.scenario import load_scenario, load_yaml
+    from tools.stacked_rings import ring_raw, ring_yaml
+
+    path = ROOT / "configs" / "ring30.yaml"
+    assert path.read_text() == ring_yaml(3)  # regenerate: python -m tools.stacked_rings 3
+    sc = load_scenario(path)  # validated: bearing rigid, B_ff nonsingular
+    assert sc.n == 30 and sc.leader_ids == (1, 26)
+    # two rings reproduce ring20's places and graph
+    ref, two = load_yaml(ROOT / "configs" / "ring20.yaml"), ring_raw(2)
+    assert sorted(map(tuple, two["graph"]["edges"])) == sorted(map(tuple, ref["graph"]["edges"]))
+    assert [a["desired"] for a in two["agents"]] == [a["desired"] for a in ref["agents"]]
