@@ -70,6 +70,9 @@ class CompanionApp:
         self._signals = 0
         self._stuck = False  # a task outlived its cancellation on exit
         self.latencies_ms: list[float] = []
+        # the first periodic record save comes this much later than record_every_s: a host of
+        # several companions (companion.host) spreads their saves over the period
+        self.record_phase_s = 0.0
 
     # -- plumbing --------------------------------------------------------------------------
     async def _dispatch(self, out: Outbox) -> None:
@@ -159,6 +162,7 @@ class CompanionApp:
             self.status_file = None
 
     async def _record_saver(self) -> None:
+        await asyncio.sleep(self.record_phase_s)
         while True:
             await asyncio.sleep(self.core.cfg.record_every_s)
             await self.save_record()

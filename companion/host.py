@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import asyncio
 import contextvars
+import gc
 import logging
 import os
 import signal
@@ -112,6 +113,9 @@ async def run_host(
                     failed = True
                     stop_all("start failed")
                     break
+                # the periodic record saves one after another, not all in the same moment (10
+                # at once held the loop past the shim's 0.5 s lockstep timeout on a loaded machine)
+                app.record_phase_s = len(apps) * la.cfg.record_every_s / len(launches)
                 apps.append(app)
                 task = asyncio.create_task(
                     app.run(install_signals=False), name=f"companion-{la.cfg.agent_id}"
@@ -123,6 +127,10 @@ async def run_host(
             conn = asyncio.create_task(app.mqtt_connected.wait())
             await asyncio.wait({conn, task}, timeout=stagger_s, return_when="FIRST_COMPLETED")
             conn.cancel()
+        # what start-up made (modules, scenarios, cores) lives as long as the process: out of
+        # the collector's way, so that a full collection scans what the flight allocates only
+        # (one heap holds every companion's objects here, and a long pause holds the lockstep)
+        gc.freeze()
         log.info("%d companions running in process %d", len(apps), os.getpid())
         pending = set(tasks)
         while pending:
