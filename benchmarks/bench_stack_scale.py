@@ -263,38 +263,83 @@ def one_run(n: int, mode: str, duration_s: float, broker: str, work: Path) -> di
     return res
 
 
+def _mode_label(mode: str) -> str:
+    if mode == "process":
+        return "one companion process per vehicle"
+    k = mode[4:]
+    return f"companions in {k} host process{'es' if k != '1' else ''}"
+
+
 def plot(res: dict[str, Any], path: Path = PLOT) -> None:
-    """Vehicles → sim/wall, one line per mode (the median of the repeats), with the 1x line."""
+    """Left: vehicles → sim/wall per mode (the median of the repeats, each run a dot), with the
+    1x line. Right: CPU per vehicle per sim second of the shim and of the companions."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    label = {"process": "one companion process per vehicle"}
-    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(10.5, 4.0))
     modes = sorted({r["mode"] for r in res["runs"]}, key=lambda m: (m != "process", m))
     for mode in modes:
-        pts: dict[int, list[float]] = {}
-        for r in res["runs"]:
-            if r["mode"] == mode and "sim_per_wall" in r:
-                pts.setdefault(r["vehicles"], []).append(r["sim_per_wall"])
-        if not pts:
+        runs = [r for r in res["runs"] if r["mode"] == mode and "sim_per_wall" in r]
+        if not runs:
             continue
+        pts: dict[int, list[dict[str, Any]]] = {}
+        for r in runs:
+            pts.setdefault(r["vehicles"], []).append(r)
         n = sorted(pts)
-        med = [sorted(pts[k])[len(pts[k]) // 2] for k in n]
-        k = mode[4:] if mode.startswith("host") else ""
-        name = label.get(mode, f"companions in {k} process{'es' if k != '1' else ''}")
-        ax.plot(n, med, marker="o", label=name)
-        for x in n:
-            ax.scatter([x] * len(pts[x]), pts[x], s=10, alpha=0.4, color=ax.lines[-1].get_color())
+
+        def med(xs: list[float]) -> float:
+            return sorted(xs)[len(xs) // 2]
+
+        line = ax.plot(
+            n,
+            [med([r["sim_per_wall"] for r in pts[k]]) for k in n],
+            marker="o",
+            label=_mode_label(mode),
+        )[0]
+        for k in n:
+            ax.scatter(
+                [k] * len(pts[k]),
+                [r["sim_per_wall"] for r in pts[k]],
+                s=10,
+                alpha=0.4,
+                color=line.get_color(),
+            )
+        comp = [
+            med([r["cpu"]["companions"]["cpu_ms_per_sim_s_per_vehicle"] for r in pts[k]]) for k in n
+        ]
+        bx.plot(n, comp, marker="o", color=line.get_color(), label=f"companions, {mode}")
+    shim: dict[int, list[float]] = {}
+    for r in res["runs"]:
+        if "cpu" in r and "shim" in r["cpu"]:
+            shim.setdefault(r["vehicles"], []).append(
+                r["cpu"]["shim"]["cpu_ms_per_sim_s_per_vehicle"]
+            )
+    ns = sorted(shim)
+    bx.plot(
+        ns,
+        [sorted(shim[k])[len(shim[k]) // 2] for k in ns],
+        marker="s",
+        color="k",
+        ls="--",
+        label="sitl-shim (all modes)",
+    )
     ax.axhline(1.0, color="k", lw=0.8, ls="--")
-    ax.set_xlabel("vehicles (shim + companions + broker, lockstep)")
+    ax.set_xlabel("vehicles (shim + companions + Mosquitto, lockstep)")
     ax.set_ylabel("sim s / wall s")
-    load = res.get("others_cores_median")
-    extra = f"; other work on the machine ≈ {load:.1f} cores" if load is not None else ""
-    ax.set_title(f"full stack scaling, {res['machine']['cpus']} cores{extra}", fontsize=10)
+    others = res.get("others_cores_median")
+    extra = f"; others' work ≈ {others:.1f} of them" if others is not None else ""
+    ax.set_title(f"full stack, {res['machine']['cpus']} cores{extra}", fontsize=10)
+    ax.set_ylim(bottom=0)
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8)
+    bx.set_xlabel("vehicles")
+    bx.set_ylabel("CPU ms per vehicle per sim s")
+    bx.set_title("CPU per vehicle (over the flight)", fontsize=10)
+    bx.set_ylim(bottom=0)
+    bx.grid(True, alpha=0.3)
+    bx.legend(fontsize=8)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
