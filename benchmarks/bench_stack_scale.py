@@ -192,7 +192,12 @@ def one_run(n: int, mode: str, duration_s: float, broker: str, work: Path) -> di
         str(cpp),
         # 30 companion processes on a loaded machine took more than the default 60 s to start
         "--ready-timeout",
-        "900",
+        "300",
+        # the companion's form-up to its initial position must end within 60 s of wall time
+        # (a safety timeout on a real vehicle): at 0.1-0.2x under a load of 15 a follower of
+        # ring20 did not make it and held, so the flight never started
+        "--set",
+        "companion.form_up_timeout_s=600",
     ]
     load0 = os.getloadavg()
     t_begin = time.monotonic()
@@ -217,6 +222,7 @@ def one_run(n: int, mode: str, duration_s: float, broker: str, work: Path) -> di
     res: dict[str, Any] = {
         "vehicles": n,
         "mode": mode,
+        "duration_s": duration_s,
         "companions_per_process": cpp,
         "companion_processes": math.ceil(n / cpp) if cpp > 1 else n,
         "exit_code": rc,
