@@ -131,7 +131,7 @@ def test_host_mode_flies_small5_like_one_process_per_vehicle(tmp_path: Path) -> 
     # from run to run (in either mode); the formation error must be as good
     print(f"small5 STA median e_m over [4, 8] s: {medians}")
     assert medians["host"] < 0.01 and medians["process"] < 0.01, medians
-    assert medians["host"] == pytest.approx(medians["process"], rel=0.25), medians
+    assert medians["host"] == pytest.approx(medians["process"], rel=0.1), medians
 
 
 @pytest.mark.integration
