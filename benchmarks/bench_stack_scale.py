@@ -27,6 +27,7 @@ import math
 import os
 import platform
 import re
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -277,8 +278,9 @@ def _mode_label(mode: str) -> str:
 
 
 def plot(res: dict[str, Any], path: Path = PLOT) -> None:
-    """Left: vehicles → sim/wall per mode (the median of the repeats, each run a dot), with the
-    1x line. Right: CPU per vehicle per sim second of the shim and of the companions."""
+    """Left: vehicles → sim/wall per mode (the best of the repeats, the least disturbed by
+    other work; each run a dot), with the 1x line. Right: CPU per vehicle per sim second of
+    the shim and of the companions (medians)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -296,11 +298,11 @@ def plot(res: dict[str, Any], path: Path = PLOT) -> None:
         n = sorted(pts)
 
         def med(xs: list[float]) -> float:
-            return sorted(xs)[len(xs) // 2]
+            return float(statistics.median(xs))
 
-        line = ax.plot(
+        line = ax.plot(  # the best run: the least disturbed by the machine's other work
             n,
-            [med([r["sim_per_wall"] for r in pts[k]]) for k in n],
+            [max(r["sim_per_wall"] for r in pts[k]) for k in n],
             marker="o",
             label=_mode_label(mode),
         )[0]
@@ -325,7 +327,7 @@ def plot(res: dict[str, Any], path: Path = PLOT) -> None:
     ns = sorted(shim)
     bx.plot(
         ns,
-        [sorted(shim[k])[len(shim[k]) // 2] for k in ns],
+        [statistics.median(shim[k]) for k in ns],
         marker="s",
         color="k",
         ls="--",
@@ -334,15 +336,16 @@ def plot(res: dict[str, Any], path: Path = PLOT) -> None:
     ax.axhline(1.0, color="k", lw=0.8, ls="--")
     ax.set_xlabel("vehicles (shim + companions + Mosquitto, lockstep)")
     ax.set_ylabel("sim s / wall s")
-    others = res.get("others_cores_median")
-    extra = f"; others' work ≈ {others:.1f} of them" if others is not None else ""
-    ax.set_title(f"full stack, {res['machine']['cpus']} cores{extra}", fontsize=10)
+    ax.set_title(
+        f"full stack, {res['machine']['cpus']} shared cores (line: best run, dots: every run)",
+        fontsize=10,
+    )
     ax.set_ylim(bottom=0)
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8)
     bx.set_xlabel("vehicles")
     bx.set_ylabel("CPU ms per vehicle per sim s")
-    bx.set_title("CPU per vehicle (over the flight)", fontsize=10)
+    bx.set_title("CPU per vehicle over the flight (medians)", fontsize=10)
     bx.set_ylim(bottom=0)
     bx.grid(True, alpha=0.3)
     bx.legend(fontsize=8)
