@@ -72,6 +72,9 @@ class CompanionApp:
         self._stuck = False  # a task outlived its cancellation on exit
         self.latencies_ms: list[float] = []
         self._record_started = False
+        # the first periodic record save comes this much later than record_every_s: a host of
+        # several companions (companion.host) spreads their saves over the period
+        self.record_phase_s = 0.0
 
     # -- plumbing --------------------------------------------------------------------------
     async def _dispatch(self, out: Outbox) -> None:
@@ -161,6 +164,7 @@ class CompanionApp:
             self.status_file = None
 
     async def _record_saver(self) -> None:
+        await asyncio.sleep(self.record_phase_s)
         while True:
             await asyncio.sleep(self.core.cfg.record_every_s)
             await self.save_record()
@@ -278,6 +282,11 @@ class CompanionApp:
                 self.mqtt_dropped += 1
                 log.warning("MQTT publish to %s failed: %s", p.topic, exc)
 
+    @property
+    def stuck(self) -> bool:
+        """A task did not stop within ``STOP_TASKS_TIMEOUT_S`` of its cancellation on exit."""
+        return self._stuck
+
     # -- lifecycle -------------------------------------------------------------------------
     def request_stop(self, reason: str = "signal") -> None:
         """First call: start the handover (Hold/Land) and exit; second call: exit now."""
@@ -371,7 +380,7 @@ class CompanionApp:
         await asyncio.sleep(0.05)
 
 
-async def run_companion(
+async def open_companion(
     sc: Scenario,
     cfg: CompanionConfig,
     mavlink_url: str,
@@ -379,8 +388,8 @@ async def run_companion(
     record_path: Path | None = None,
     signing: tuple[MavlinkSigning, TimestampFile] | None = None,
     status_file: Path | None = None,
-) -> int:
-    """Open the link and run until signalled (the CLI's body)."""
+) -> CompanionApp:
+    """Open the link and build the companion (``LinkError`` if the link cannot be opened)."""
     link = await open_stream(mavlink_url)
     local = link.get_extra_info("local")
     log.info(
@@ -399,7 +408,7 @@ async def run_companion(
     )
     if signing is not None:
         log.info("MAVLink 2 signing on (timestamps reserved in %s)", signing[1].path)
-    app = CompanionApp(
+    return CompanionApp(
         CompanionCore(
             sc,
             cfg,
@@ -413,7 +422,20 @@ async def run_companion(
         timestamp_file=None if signing is None else signing[1],
         status_file=status_file,
     )
+
+
+async def run_companion(
+    sc: Scenario,
+    cfg: CompanionConfig,
+    mavlink_url: str,
+    broker: BrokerAddress | None,
+    record_path: Path | None = None,
+    signing: tuple[MavlinkSigning, TimestampFile] | None = None,
+    status_file: Path | None = None,
+) -> int:
+    """Open the link and run until signalled (the CLI's body)."""
+    app = await open_companion(sc, cfg, mavlink_url, broker, record_path, signing, status_file)
     return await app.run()
 
 
-__all__ = ["BrokerAddress", "CompanionApp", "run_companion"]
+__all__ = ["BrokerAddress", "CompanionApp", "open_companion", "run_companion"]
