@@ -65,6 +65,7 @@ class Timeouts:
     ack_s: float = 10.0  # command → every companion acknowledged
     stall_s: float = 30.0  # no shim sim-time progress while flying
     hold_s: float = 5.0  # hold acks before we stop anyway
+    hold_resend_s: float = 1.0  # the same hold again to whoever has not acknowledged it yet
     stop_companions_s: float = 10.0  # SIGTERM → SIGKILL (they confirm Hold before exiting)
     stop_shim_s: float = 15.0  # SIGTERM → SIGKILL (it writes its record)
 
@@ -122,6 +123,7 @@ class LaunchCore:
         self._last_progress_sim = -math.inf
         self._last_sim_change = now_s
         self._hold_cmd: str | None = None
+        self._hold_pub: Publish | None = None
         self._hold_why = ""
         self._hold_ok = False
         self._start_cmd: str | None = None
@@ -269,6 +271,7 @@ class LaunchCore:
         """Hold the fleet; the run finishes (``ok`` or not) once every hold is acknowledged."""
         pub = self._command("hold", now_s)
         self._hold_cmd = pub.payload["cmd_id"]
+        self._hold_pub = pub
         self._enter(Stage.HOLDING, now_s)
         self._hold_why = why
         self._hold_ok = ok
@@ -359,6 +362,15 @@ class LaunchCore:
         missing = self._missing_acks(self._hold_cmd)
         done = not missing or now_s - self._stage_since > self.timeouts.hold_s
         if not done:
+            # Commands are QoS 1 on clean sessions: a companion that was off the broker when the
+            # hold went out never gets it. The same command (same cmd_id: a companion already
+            # holding acknowledges it again) goes out until every vehicle has answered.
+            if (
+                self._hold_pub is not None
+                and now_s - self._cmd_sent[self._hold_cmd] >= self.timeouts.hold_resend_s
+            ):
+                self._cmd_sent[self._hold_cmd] = now_s
+                out.append(self._hold_pub)
             return out
         if missing:
             out.append(Say(f"hold not acknowledged by {missing} within {self.timeouts.hold_s:g} s"))

@@ -181,3 +181,22 @@ def test_stall_crash_and_interrupt(sc: Scenario) -> None:
     core = LaunchCore(sc, 10.0, now_s=0.0)
     core.interrupt("interrupted")
     assert core.tick(0.1) == [Finish(False, "interrupted")]  # nothing started: nothing to hold
+
+
+def test_hold_is_resent_to_vehicles_that_have_not_acknowledged_it(sc: Scenario) -> None:
+    core, cid = _started(sc, Timeouts(hold_s=5.0, hold_resend_s=1.0))
+    for vid in sc.ids:
+        ack(core, cid, vid, 0.2)
+    core.interrupt("interrupted")
+    (hold,) = pubs(core.tick(1.0))
+    hid = hold.payload["cmd_id"]
+    for vid in sc.ids[:-1]:
+        ack(core, hid, vid, 1.1)
+    assert pubs(core.tick(1.5)) == []  # not a second yet
+    (again,) = pubs(core.tick(2.05))
+    assert again.payload == hold.payload  # the same command, the same cmd_id
+    assert pubs(core.tick(2.5)) == []
+    assert len(pubs(core.tick(3.1))) == 1
+    ack(core, hid, sc.ids[-1], 3.2)  # the last one answers: done, nothing more is sent
+    acts = core.tick(3.3)
+    assert pubs(acts) == [] and acts[-1] == Finish(False, "interrupted")
