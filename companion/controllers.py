@@ -225,7 +225,29 @@ def _single(e: FloatArray, eps: FloatArray) -> tuple[FloatArray, FloatArray]:
     return e[None, :], eps[None, :]
 
 
-class STAController:
+class _OneAgentUpdate:
+    """``update`` (one agent) in terms of the batch law ``update_batch``: one way in for both
+    controllers."""
+
+    n_agents: int
+
+    def update_batch(
+        self,
+        t_s: float,
+        e: FloatArray,
+        eps: FloatArray,
+        active: NDArray[np.bool_] | None = None,
+    ) -> BatchOutput:
+        raise NotImplementedError
+
+    def update(self, t_s: float, e: FloatArray, eps: FloatArray) -> ControlOutput:
+        if self.n_agents != 1:
+            raise ValueError(f"update is for one agent; this controller has {self.n_agents}")
+        e2, eps2 = _single(e, eps)
+        return self.update_batch(t_s, e2, eps2).row(0)
+
+
+class STAController(_OneAgentUpdate):
     """The paper's bearing-only Super-Twisting controller (eq. 14), per axis, on a batch of
     ``n_agents`` agents (rows; the companion runs a batch of one, ``fleet lab`` all its
     followers in one call). Each agent has its own integral state ν and time of its last
@@ -252,12 +274,6 @@ class STAController:
     def nu(self) -> FloatArray:
         """The integral state ν [m/s²; ENU] (a copy): ``(3,)`` for one agent, else ``(n, 3)``."""
         return self._nu[0].copy() if self.n_agents == 1 else self._nu.copy()
-
-    def update(self, t_s: float, e: FloatArray, eps: FloatArray) -> ControlOutput:
-        if self.n_agents != 1:
-            raise ValueError(f"update is for one agent; this controller has {self.n_agents}")
-        e2, eps2 = _single(e, eps)
-        return self.update_batch(t_s, e2, eps2).row(0)
 
     def update_batch(
         self,
@@ -308,7 +324,7 @@ class STAController:
         return BatchOutput(t_s, u, raw, sat, ok, s=s, nu=nu)
 
 
-class PDController:
+class PDController(_OneAgentUpdate):
     """Bearing-only PD: ``u = −(k0 e + k1 ε)``, per axis, on a batch of ``n_agents`` agents.
     ``paper_sign=True`` uses the paper's printed ``u = +(k0 e + k1 ε)``, kept only to
     demonstrate that it diverges."""
@@ -330,12 +346,6 @@ class PDController:
 
     def reset(self) -> None:
         pass
-
-    def update(self, t_s: float, e: FloatArray, eps: FloatArray) -> ControlOutput:
-        if self.n_agents != 1:
-            raise ValueError(f"update is for one agent; this controller has {self.n_agents}")
-        e2, eps2 = _single(e, eps)
-        return self.update_batch(t_s, e2, eps2).row(0)
 
     def update_batch(
         self,
