@@ -8,6 +8,11 @@ initial positions, RMS) and the start after t0, the wall time and the machine's 
 
     .venv/bin/python benchmarks/bench_px4.py --px4 ../shared/px4
         [--scenario configs/small5-px4.yaml] [--runs 3] [--duration 40] [--hold 20] [--no-shim]
+        [--fleet-args '--companions-per-process 10']
+
+The shim flies the file twice: as it is, and with the shim's PX4-calibrated profile fitted to
+PX4 with the scenario's EKF2 settings (PX4's defaults, or conditions/px4-sih-ekf.yaml's when the
+scenario sets those: conditions/px4-sih-ekf-profile.yaml).
 
 Writes benchmarks/results/px4-<scenario name>.json. Each PX4 run goes into a private network
 namespace when `unshare -n` works, so that nothing else on the machine shares PX4's ports.
@@ -19,6 +24,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
 import subprocess
 import sys
 import tempfile
@@ -58,18 +64,29 @@ def time_below(out: Path, level: float) -> float | None:
 
 
 #: the shim's PX4-calibrated profile (PX4 SIH's measured response and EKF-like estimate error),
-#: flown on the same scenario file for comparison with the real binary
-PROFILE = ("dynamics={kind: px4_sih}", "estimate_noise={kind: ekf}")
+#: flown on the same scenario file for comparison with the real binary: fitted to PX4 with its
+#: default EKF2 settings, and to PX4 with conditions/px4-sih-ekf.yaml's (EKF2 told SIH's IMU
+#: noise), which a scenario that sets those parameters is compared with
+PROFILE = ("--set", "dynamics={kind: px4_sih}", "--set", "estimate_noise={kind: ekf}")
+PROFILE_SIH_EKF = ("--conditions", "configs/conditions/px4-sih-ekf-profile.yaml")
+SIH_EKF_PARAMS = {"EKF2_ACC_NOISE": 1.0, "EKF2_GYR_NOISE": 0.1}
+
+
+def profile_for(px4_params: dict[str, Any]) -> tuple[str, ...]:
+    """The shim profile fitted to PX4 with these EKF2 settings (px4-sih-ekf's or the defaults)."""
+    if all(px4_params.get(k) == v for k, v in SIH_EKF_PARAMS.items()):
+        return PROFILE_SIH_EKF
+    return PROFILE
 
 
 def one_run(
-    args: argparse.Namespace, autopilot: str, out: Path, sets: tuple[str, ...] = ()
+    args: argparse.Namespace, autopilot: str, out: Path, extra: tuple[str, ...] = ()
 ) -> dict[str, Any]:
+    """One ``fleet run`` of the scenario; ``extra``: further ``fleet run`` arguments."""
     cmd = [*FLEET, "run", args.scenario, "--controller", "sta", "--no-lab", "--out", str(out)]
     cmd += ["--duration", str(args.duration), "--hold-before-start", str(args.hold)]
     cmd += ["--set", f"metric_window_s=[{args.duration / 2:g}, {args.duration:g}]"]
-    for kv in sets:
-        cmd += ["--set", kv]
+    cmd += shlex.split(args.fleet_args) + list(extra)
     if autopilot == "px4-sih":
         cmd = [*netns_prefix(), *cmd, "--autopilot", "px4-sih", "--px4", str(args.px4)]
         cmd += ["--px4-boot-stagger", str(args.stagger)]
@@ -81,7 +98,7 @@ def one_run(
     wall = time.perf_counter() - t0
     res: dict[str, Any] = {
         "autopilot": autopilot,
-        "set": list(sets),
+        "set": list(extra),
         "exit_code": proc.returncode,
         "wall_s": round(wall, 1),
         "load_before": [round(x, 2) for x in load0],
@@ -166,6 +183,12 @@ def main() -> int:
     )
     ap.add_argument("--json", type=Path, default=None, help="results file")
     ap.add_argument(
+        "--fleet-args",
+        default="",
+        metavar="ARGS",
+        help="more `fleet run` arguments for every run, e.g. '--companions-per-process 10'",
+    )
+    ap.add_argument(
         "--adopt",
         type=Path,
         default=None,
@@ -188,7 +211,8 @@ def main() -> int:
             out = Path(a["out"])
             runs.append(r | summarise(out) if (out / "summary.json").exists() else r)
     with tempfile.TemporaryDirectory(prefix="bench-px4-") as tmp:
-        shim: list[tuple[str, tuple[str, ...]]] = [("sitl-shim", ()), ("sitl-shim", PROFILE)]
+        profile = profile_for(dict(sc.px4_params))
+        shim: list[tuple[str, tuple[str, ...]]] = [("sitl-shim", ()), ("sitl-shim", profile)]
         plan = ([] if args.no_shim else shim) + [("px4-sih", ())] * args.runs
         if args.adopt is not None:
             plan = []

@@ -1,6 +1,9 @@
-"""The ``px4_sih`` dynamics profile against the committed recording of real PX4 v1.16 SIH
-(``tests/data/px4/responses-v1.16.0.npz``, 4 runs): the fit script reproduces the profile's
-defaults, and the profile's step responses match the recording's.
+"""The ``px4_sih`` dynamics profile against the committed recordings of real PX4 v1.16 SIH:
+``tests/data/px4/responses-v1.16.0.npz`` (4 runs, PX4's default EKF2 settings) against the
+profile's defaults, and ``responses-v1.16.0-sih-ekf.npz`` (4 runs, EKF2 told SIH's IMU noise by
+``configs/conditions/px4-sih-ekf.yaml``) against ``configs/conditions/px4-sih-ekf-profile.yaml``.
+For each, the fit script reproduces the profile's numbers (dynamics and estimate noise), and the
+profile's step responses match the recording's.
 
 How the responses are compared (``tools/px4/fit_profile.py``): each experiment is flown by 32
 profile vehicles in antithetic pairs (a seed and its mirror image, so their random attitude
@@ -18,19 +21,27 @@ mean over its 4 runs:
 - v_up 1 s and 2 s after 1 m/s² up began: within 30 % of the recorded means.
 - zero acceleration for 30 s: the mean horizontal drift within 30 % of PX4's (9.2 m) and the
   mean height change within the recorded runs' range (it sinks).
-- the spread: the profile's run-to-run sd of v_north at 3 s within a factor 2 of PX4's.
+- the spread: the profile's run-to-run sd of v_north at 3 s inside the 95 % confidence interval
+  of a standard deviation estimated from 4 runs, 0.57-3.7x the recorded one (chi-square with 3
+  degrees of freedom: sqrt(3/9.348) and sqrt(3/0.2158)). Measured 1.3x (default EKF2) and 2.0x
+  (px4-sih-ekf, whose 4 runs scatter only 0.040 m/s).
 """
 
 from __future__ import annotations
 
 import math
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 
+from formation.scenario import load_yaml
+from formation.schema import EkfEstimateNoise
 from sitl_shim.px4_sih import Px4SihModel, Px4SihParams
 from sitl_shim.quadrotor import Limits, Reference
 from tools.px4.fit_profile import (
+    RECORDING,
     fit,
     fly,
     north_step,
@@ -39,26 +50,53 @@ from tools.px4.fit_profile import (
     recorded_numbers,
 )
 
+ROOT = Path(__file__).resolve().parents[1]
+#: the 95 % confidence interval of a true sd, as multiples of the sd of 4 samples
+SD_CI_4_RUNS = (math.sqrt(3 / 9.348), math.sqrt(3 / 0.2158))
+SIH_EKF_PROFILE = load_yaml(ROOT / "configs" / "conditions" / "px4-sih-ekf-profile.yaml")
+#: recording → (the profile's dynamics parameters, its estimate-noise parameters)
+CASES: dict[str, tuple[Path, dict[str, Any], dict[str, Any]]] = {
+    "default-ekf2": (RECORDING, {}, {}),
+    "px4-sih-ekf": (
+        RECORDING.with_name("responses-v1.16.0-sih-ekf.npz"),
+        {k: v for k, v in SIH_EKF_PROFILE["dynamics"].items() if k != "kind"},
+        {k: v for k, v in SIH_EKF_PROFILE["estimate_noise"].items() if k != "kind"},
+    ),
+}
+
+
+@pytest.fixture(scope="module", params=list(CASES))
+def case(request: pytest.FixtureRequest) -> tuple[Path, dict[str, Any], dict[str, Any]]:
+    return CASES[request.param]
+
 
 @pytest.fixture(scope="module")
-def recorded() -> dict[str, dict[str, float]]:
-    return recorded_numbers()
+def recorded(case: tuple[Path, dict[str, Any], dict[str, Any]]) -> dict[str, dict[str, float]]:
+    return recorded_numbers(case[0])
 
 
 @pytest.fixture(scope="module")
-def flown() -> dict[str, dict[str, float]]:
-    v0 = recorded_initial_velocities()
-    out = profile_numbers(Px4SihParams(), seeds=32, v0=v0, experiments=("north", "up"))
-    out |= profile_numbers(Px4SihParams(), seeds=64, v0=v0, experiments=("zero",))
+def flown(case: tuple[Path, dict[str, Any], dict[str, Any]]) -> dict[str, dict[str, float]]:
+    path, dyn, _ = case
+    v0 = recorded_initial_velocities(path)
+    params = Px4SihParams(**dyn)
+    out = profile_numbers(params, seeds=32, v0=v0, experiments=("north", "up"))
+    out |= profile_numbers(params, seeds=64, v0=v0, experiments=("zero",))
     return out
 
 
-def test_the_fit_script_reproduces_the_profile_defaults() -> None:
-    f = fit()
-    defaults = Px4SihParams()
+def test_the_fit_script_reproduces_the_profile(
+    case: tuple[Path, dict[str, Any], dict[str, Any]],
+) -> None:
+    path, dyn, est = case
+    f = fit(path)
+    profile = Px4SihParams(**dyn)
     for name, value in f["params"].items():
-        assert getattr(defaults, name) == pytest.approx(value, rel=0.02, abs=1e-3), name
+        assert getattr(profile, name) == pytest.approx(value, rel=0.02, abs=1e-3), name
     assert f["thrust_gain"] == pytest.approx(1.0, abs=0.05)  # truth: v̇ = g·tilt − k·v
+    noise = EkfEstimateNoise(**est)
+    for name, value in f["estimate_noise"].items():
+        assert getattr(noise, name) == pytest.approx(value, rel=0.02, abs=0.011), name
 
 
 def test_velocity_at_3_and_6_s_within_20_percent(
@@ -70,7 +108,7 @@ def test_velocity_at_3_and_6_s_within_20_percent(
     assert abs(m6 - r6["mean"]) <= 0.20 * r3["mean"], (m6, r6)
     assert abs(m6 - r6["mean"]) <= 2 * r6["sd"] / math.sqrt(4), (m6, r6)
     sd3 = flown["v_north_3s"]["sd"]
-    assert 0.5 * r3["sd"] <= sd3 <= 2.0 * r3["sd"], (sd3, r3)
+    assert SD_CI_4_RUNS[0] * r3["sd"] <= sd3 <= SD_CI_4_RUNS[1] * r3["sd"], (sd3, r3)
 
 
 def test_vertical_response_within_30_percent(

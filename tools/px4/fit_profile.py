@@ -17,12 +17,16 @@ this order (each from the part of the recording that shows it best):
   hover_bias_*        the true vertical acceleration left over in 30 s of zero acceleration,
                       (Δv + k·Δz)/T per run: mean and sd
 
+and the ``estimate_noise: {kind: ekf}`` parameters (PX4's position and velocity estimate −
+truth in the 60 s hover: sd and 1/e time per ENU axis, means over runs),
 then flies the fitted profile (``sitl_shim.px4_sih.Px4SihModel``, many seeds) through the same
 experiments and prints its numbers beside the recording's.
 
 examples:
   tools/px4/fit_profile.py                      # fit, compare, print
   tools/px4/fit_profile.py --json out/fit.json  # also write the numbers
+  tools/px4/fit_profile.py --recording tests/data/px4/responses-v1.16.0-sih-ekf.npz
+                                                # PX4 with conditions/px4-sih-ekf.yaml's EKF2
 """
 
 from __future__ import annotations
@@ -206,6 +210,22 @@ def fit_attitude_errors(
     }
 
 
+def fit_estimate_error(meta: dict[str, Any]) -> dict[str, list[float]]:
+    """The ``estimate_noise: {kind: ekf}`` parameters: PX4's position and velocity estimate −
+    truth in the 60 s hover, per ENU axis the sd and the 1/e time, each the mean over runs."""
+    hover = [rm["summary"]["ekf_hover"] for rm in meta["runs"]]
+
+    def mean(key: str, ndigits: int) -> list[float]:
+        return [round(float(x), ndigits) for x in np.mean([h[key] for h in hover], axis=0)]
+
+    return {
+        "pos_sd_m": mean("ekf_pos_err_sd_enu", 2),
+        "pos_tau_s": mean("ekf_pos_err_corr_time_s", 1),
+        "vel_sd_m_s": mean("ekf_vel_err_sd_enu", 2),
+        "vel_tau_s": mean("ekf_vel_err_corr_time_s", 1),
+    }
+
+
 def fit(path: Path = RECORDING) -> dict[str, Any]:
     """All the fitted parameters (``params``: the ``Px4SihParams`` fields) and side numbers."""
     meta, runs = load(path)
@@ -229,6 +249,7 @@ def fit(path: Path = RECORDING) -> dict[str, Any]:
     return {
         "recording": str(path.relative_to(ROOT) if path.is_relative_to(ROOT) else path),
         "params": params,
+        "estimate_noise": fit_estimate_error(meta),
         "thrust_gain": drag["thrust_gain"],
         "hover_bias_per_run_m_s2": hb,
         "tilt_bias_per_run_ne_m_s2": att["tilt_bias_per_run_ne"],
@@ -396,6 +417,9 @@ def main(argv: list[str] | None = None) -> int:
     for k, v in f["params"].items():
         print(f"  {k:22s} {v}")
     print(f"  (thrust gain {f['thrust_gain']:.3f}: 1 = truth accelerates by g·tilt)")
+    print("estimate_noise (kind ekf), E / N / U:")
+    for k, v in f["estimate_noise"].items():
+        print(f"  {k:22s} {v}")
     print(f"\n{'quantity':14s} {'PX4 mean ± sd (4 runs)':>26s}   {'profile mean ± sd':>22s}")
     for k in rec:
         r, o = rec[k], ours[k]

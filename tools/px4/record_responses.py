@@ -61,6 +61,7 @@ from fleet.px4 import (
     exit_on_sigterm,
     reexec_in_private_netns,
 )
+from formation.scenario import load_yaml
 from tools.px4.flight import (
     MASK_ACCEL,
     MASK_POS,
@@ -175,7 +176,8 @@ def est_enu(f: Flight) -> tuple[float, float, float]:
 def fly_run(
     args: argparse.Namespace, run: int, log: Callable[[str], None]
 ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-    params = {"COM_OBL_RC_ACT": 5}  # a lost stream ends in Hold (hovering), not a landing
+    params: dict[str, Any] = {"COM_OBL_RC_ACT": 5}  # a lost stream ends in Hold, not a landing
+    params.update(args.param)
     load0 = loadavg()
     with Px4Sih(px4_dir=args.px4, params=params, instances=range(40, 100)) as px4:
         f = Flight(px4, out=None)
@@ -725,6 +727,21 @@ def px4_version(px4_dir: Path) -> str:
     return "v1.16.0 (tag commit 6ea3539157)" if "v1.16.0" in readme else "unknown"
 
 
+def param_arg(text: str) -> tuple[str, float | int]:
+    """``NAME=VALUE`` of a PX4 parameter; the value as an int when it is one, else a float."""
+    name, sep, value = text.partition("=")
+    if not sep or not name.strip():
+        raise argparse.ArgumentTypeError(f"{text!r}: expected NAME=VALUE")
+    try:
+        return name.strip(), int(value)
+    except ValueError:
+        pass
+    try:
+        return name.strip(), float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: {value!r} is not a number") from None
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -754,6 +771,21 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--truth-hz", type=float, default=50.0, help="HIL_STATE_QUATERNION rate")
     ap.add_argument("--min-alt", type=float, default=2.0, help="abort a segment below [m] truth")
+    ap.add_argument(
+        "--param",
+        action="append",
+        type=param_arg,
+        default=[],
+        metavar="NAME=VALUE",
+        help="a PX4 parameter set at boot, repeatable (e.g. --param EKF2_ACC_NOISE=1.0)",
+    )
+    ap.add_argument(
+        "--conditions",
+        type=Path,
+        default=None,
+        help="also set the px4_params of this condition file (e.g. "
+        "configs/conditions/px4-sih-ekf.yaml); --param wins over it",
+    )
     ap.add_argument("--netns", action="store_true", help="run in a private network namespace")
     ap.add_argument("--summary", type=Path, default=None, help="print the numbers of a recording")
     args = ap.parse_args(argv)
@@ -763,6 +795,11 @@ def main(argv: list[str] | None = None) -> int:
         print_summary(meta)
         return 0
     args.segments = [s for s in args.segments.split(",") if s]
+    params: dict[str, Any] = {}
+    if args.conditions is not None:
+        params.update(load_yaml(args.conditions).get("px4_params") or {})
+    params.update(dict(args.param))
+    args.param = params
     bad = [s for s in args.segments if s not in SEGMENTS]
     if bad:
         ap.error(f"unknown segments {bad}")
