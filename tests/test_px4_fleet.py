@@ -292,17 +292,28 @@ def test_the_px4_formation_converges_to_the_leader_floor(px4_fleet_run: tuple[Pa
 @NEEDS_PX4
 @pytest.mark.slow
 def test_paper10_flies_on_ten_px4s(tmp_path: Path) -> None:
-    """The paper's formation on 10 real PX4 instances (~1 core of PX4s, 4-5 min): every flight
-    completes, nobody comes within 0.5 m, and e_m stays within 0.1 of the leader floor."""
+    """The paper's formation on 10 real PX4 instances (~1 core of PX4s, ~2 min) as README
+    measures it: ``configs/paper10-px4-wide.yaml`` (paper10-px4 with EKF2 told SIH's IMU noise
+    and the lower layer starting 1.5 m lower), the companions in one host process, 20 s held:
+    every flight completes, nobody comes within 0.5 m before the start or in the formation, and
+    e_m stays within 0.1 of the leader floor (measured 0.025-0.032 above it in 2 of 3 boots; the
+    third diverged, README "Flying real PX4")."""
     out = tmp_path / "run"
-    cmd = [*netns_prefix(), str(BIN / "fleet"), "run", str(ROOT / "configs" / "paper10-px4.yaml")]
+    cmd = [
+        *netns_prefix(),
+        str(BIN / "fleet"),
+        "run",
+        str(ROOT / "configs" / "paper10-px4-wide.yaml"),
+    ]
     cmd += ["--autopilot", "px4-sih", "--px4", str(PX4_DIR), "--controller", "sta"]
+    cmd += ["--companions-per-process", "10", "--hold-before-start", "20"]
     cmd += ["--duration", "40", "--set", "metric_window_s=[20, 40]", "--no-lab", "--out", str(out)]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=1200, stdin=subprocess.DEVNULL)
     summary = json.loads((out / "summary.json").read_text())
     assert summary["complete"], r.stderr[-3000:]
     s, floor = summary["sta"], summary["leader_floor"]["sta"]
     assert s["min_separation_m"] >= 0.5, s
+    assert summary["stack"]["sta"]["hold"]["min_separation_m"] >= 0.5, summary["stack"]
     assert s["table_ii"]["median"] <= floor["median"] + 0.1, (s["table_ii"], floor)
     assert not summary["failed"], summary["failed"]
 
