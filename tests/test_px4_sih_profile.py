@@ -54,30 +54,34 @@ ROOT = Path(__file__).resolve().parents[1]
 #: the 95 % confidence interval of a true sd, as multiples of the sd of 4 samples
 SD_CI_4_RUNS = (math.sqrt(3 / 9.348), math.sqrt(3 / 0.2158))
 SIH_EKF_PROFILE = load_yaml(ROOT / "configs" / "conditions" / "px4-sih-ekf-profile.yaml")
-#: recording → (the profile's dynamics parameters, its estimate-noise parameters)
-CASES: dict[str, tuple[Path, dict[str, Any], dict[str, Any]]] = {
-    "default-ekf2": (RECORDING, {}, {}),
+#: recording → (the profile's dynamics parameters, its estimate-noise parameters, the segment
+#: its tilt wander is fitted in: the hover for the default profile, zero acceleration for
+#: px4-sih-ekf's, whose per-boot tilt bias is nearly gone so the wander drives the followers)
+Case = tuple[Path, dict[str, Any], dict[str, Any], str]
+CASES: dict[str, Case] = {
+    "default-ekf2": (RECORDING, {}, {}, "ekf_hover"),
     "px4-sih-ekf": (
         RECORDING.with_name("responses-v1.16.0-sih-ekf.npz"),
         {k: v for k, v in SIH_EKF_PROFILE["dynamics"].items() if k != "kind"},
         {k: v for k, v in SIH_EKF_PROFILE["estimate_noise"].items() if k != "kind"},
+        "zero_accel",
     ),
 }
 
 
 @pytest.fixture(scope="module", params=list(CASES))
-def case(request: pytest.FixtureRequest) -> tuple[Path, dict[str, Any], dict[str, Any]]:
+def case(request: pytest.FixtureRequest) -> Case:
     return CASES[request.param]
 
 
 @pytest.fixture(scope="module")
-def recorded(case: tuple[Path, dict[str, Any], dict[str, Any]]) -> dict[str, dict[str, float]]:
+def recorded(case: Case) -> dict[str, dict[str, float]]:
     return recorded_numbers(case[0])
 
 
 @pytest.fixture(scope="module")
-def flown(case: tuple[Path, dict[str, Any], dict[str, Any]]) -> dict[str, dict[str, float]]:
-    path, dyn, _ = case
+def flown(case: Case) -> dict[str, dict[str, float]]:
+    path, dyn, _, _ = case
     v0 = recorded_initial_velocities(path)
     params = Px4SihParams(**dyn)
     out = profile_numbers(params, seeds=32, v0=v0, experiments=("north", "up"))
@@ -85,11 +89,9 @@ def flown(case: tuple[Path, dict[str, Any], dict[str, Any]]) -> dict[str, dict[s
     return out
 
 
-def test_the_fit_script_reproduces_the_profile(
-    case: tuple[Path, dict[str, Any], dict[str, Any]],
-) -> None:
-    path, dyn, est = case
-    f = fit(path)
+def test_the_fit_script_reproduces_the_profile(case: Case) -> None:
+    path, dyn, est, wander = case
+    f = fit(path, wander)
     profile = Px4SihParams(**dyn)
     for name, value in f["params"].items():
         assert getattr(profile, name) == pytest.approx(value, rel=0.02, abs=1e-3), name

@@ -6,22 +6,26 @@
 # The defaults of `dynamics: {kind: px4_sih}` and `estimate_noise: {kind: ekf}` are the same fit
 # to PX4 with its default EKF2 settings.
 #
-# Fitted by tools/px4/fit_profile.py --recording tests/data/px4/responses-v1.16.0-sih-ekf.npz
-# (4 runs of tools/px4/record_responses.py --conditions configs/conditions/px4-sih-ekf.yaml,
-# 2026-12-16, load average 1.7-5.4). With EKF2 told SIH's IMU noise the estimate's tilt bias
-# drops from 0.256 to 0.023 m/s^2 sd, its heading error from 17.4 to 3.8 deg sd and its
-# position error from 0.26 / 0.13 / 0.38 to 0.06 / 0.05 / 0.12 m sd: 30 s of zero acceleration
-# drift 1.9 m instead of 9.2 m. Flown through the recorded experiments (64 profile vehicles)
-# against PX4's 4 runs: v_north 3 s into 1 m/s^2 north 0.952 vs 0.940 m/s, at 6 s 0.059 vs
-# 0.042; v_up at 1 s 0.628 vs 0.597 m/s; 30 s drift 1.38 vs 1.91 m (tests/test_px4_sih_profile.py).
+# Fitted by tools/px4/fit_profile.py --wander zero_accel --recording
+# tests/data/px4/responses-v1.16.0-sih-ekf.npz (4 runs of tools/px4/record_responses.py
+# --conditions configs/conditions/px4-sih-ekf.yaml, 2026-12-16, load average 1.7-5.4). With EKF2
+# told SIH's IMU noise the estimate's tilt bias drops from 0.256 to 0.023 m/s^2 sd, its heading
+# error from 17.4 to 3.8 deg sd and its position error from 0.26 / 0.13 / 0.38 to
+# 0.06 / 0.05 / 0.12 m sd: 30 s of zero acceleration drift 1.9 m instead of 9.2 m. With the bias
+# nearly gone the tilt's wander is what moves an acceleration-controlled follower, so it is
+# fitted where the vehicle flies acceleration only (30 s of zero acceleration: 0.109 m/s^2,
+# 1/e after 2.1 s) rather than in the position hold (0.085 m/s^2, 1.6 s), which the default
+# profile uses. Flown through the recorded experiments (64 profile vehicles) against PX4's 4
+# runs: v_north 3 s into 1 m/s^2 north 0.952 vs 0.940 m/s, at 6 s 0.059 vs 0.042; v_up at 1 s
+# 0.628 vs 0.597 m/s; 30 s drift 1.73 vs 1.91 m (tests/test_px4_sih_profile.py).
 # The sensors and the bearing noise are not touched; PX4 parameters in the scenario still apply.
 dynamics:
   kind: px4_sih
   tau_xy_s: 0.175
   tau_z_s: 0.065
   drag_per_s: 0.985
-  tilt_error_sd_m_s2: 0.085
-  tilt_error_tau_s: 1.64
+  tilt_error_sd_m_s2: 0.109
+  tilt_error_tau_s: 2.06
   tilt_bias_sd_m_s2: 0.023
   yaw_error_sd_deg: 3.8
   hover_bias_m_s2: 0.03

@@ -12,7 +12,8 @@ this order (each from the part of the recording that shows it best):
                       velocity with that run's hover bias: the lag that fits best
   tilt_bias_sd_m_s2   estimated − true g·tilt (N, E) averaged per run over all its segments: the
                       per-boot bias; its rms over runs and axes
-  tilt_error_*        the same minus that bias in the 60 s hover: sd and 1/e time
+  tilt_error_*        the same minus that bias in the 60 s hover (--wander zero_accel: in the 30 s
+                      of zero acceleration): sd and 1/e time
   yaw_error_sd_deg    estimated − true heading, mean per run (60 s hover): rms over runs
   hover_bias_*        the true vertical acceleration left over in 30 s of zero acceleration,
                       (Δv + k·Δz)/T per run: mean and sd
@@ -25,8 +26,9 @@ experiments and prints its numbers beside the recording's.
 examples:
   tools/px4/fit_profile.py                      # fit, compare, print
   tools/px4/fit_profile.py --json out/fit.json  # also write the numbers
-  tools/px4/fit_profile.py --recording tests/data/px4/responses-v1.16.0-sih-ekf.npz
-                                                # PX4 with conditions/px4-sih-ekf.yaml's EKF2
+  tools/px4/fit_profile.py --wander zero_accel \
+      --recording tests/data/px4/responses-v1.16.0-sih-ekf.npz
+                      # PX4 with conditions/px4-sih-ekf.yaml's EKF2 (px4-sih-ekf-profile.yaml)
 """
 
 from __future__ import annotations
@@ -173,10 +175,11 @@ def fit_tau_z(
 
 
 def fit_attitude_errors(
-    meta: dict[str, Any], runs: list[dict[str, NDArray[Any]]]
+    meta: dict[str, Any], runs: list[dict[str, NDArray[Any]]], wander: str = "ekf_hover"
 ) -> dict[str, Any]:
-    """Tilt error: per-boot bias (pooled over a run's segments) and the wander around it
-    (60 s hover); heading error per boot."""
+    """Tilt error: per-boot bias (pooled over a run's segments) and the wander around it (in
+    the ``wander`` segment: the 60 s hover, or the 30 s of zero acceleration); heading error
+    per boot (60 s hover)."""
     biases, sds, taus, yaw = [], [], [], []
     for rm, d in zip(meta["runs"], runs, strict=True):
         tt, tr = d["truth_t"], d["truth"].astype(np.float64)
@@ -189,14 +192,20 @@ def fit_attitude_errors(
             per_seg.append(err)
         bias = np.concatenate(per_seg).mean(axis=0)
         biases.append(bias)
-        s = _segment(rm, "ekf_hover")
-        ta, qa = _seg(d, "est_att", s["t_start"], s["t_end"])
+        s = _segment(rm, wander)
+        # zero acceleration: from 0.5 s in (its start still carries the hold's last tilt)
+        skip = 0.5 if wander == "zero_accel" else 0.0
+        ta, qa = _seg(d, "est_att", s["t_start"] + skip, s["t_end"])
         qa = qa.astype(np.float64)
         qt = _nearest(ta, tt, tr[:, 6:10])
         err = _tilt_acc_ne(qa) - _tilt_acc_ne(qt) - bias
         dta = float(np.median(np.diff(ta)))
         sds.append(err.std(axis=0))
         taus.append([_corr_time(err[:, i], dta) for i in range(2)])
+        s = _segment(rm, "ekf_hover")
+        ta, qa = _seg(d, "est_att", s["t_start"], s["t_end"])
+        qa = qa.astype(np.float64)
+        qt = _nearest(ta, tt, tr[:, 6:10])
         ye = np.degrees(np.angle(np.exp(1j * (_yaw(qa) - _yaw(qt)))))
         yaw.append(float(ye.mean()))
     b = np.asarray(biases)
@@ -226,15 +235,16 @@ def fit_estimate_error(meta: dict[str, Any]) -> dict[str, list[float]]:
     }
 
 
-def fit(path: Path = RECORDING) -> dict[str, Any]:
-    """All the fitted parameters (``params``: the ``Px4SihParams`` fields) and side numbers."""
+def fit(path: Path = RECORDING, wander: str = "ekf_hover") -> dict[str, Any]:
+    """All the fitted parameters (``params``: the ``Px4SihParams`` fields) and side numbers;
+    ``wander``: the segment the tilt error's wander is fitted in (``fit_attitude_errors``)."""
     meta, runs = load(path)
     drag = fit_drag(meta, runs)
     k = drag["drag_per_s"]
     tau_xy = fit_tau_xy(meta, runs)
     hb = fit_hover_bias(meta, runs, k)
     tau_z = fit_tau_z(meta, runs, k, hb)
-    att = fit_attitude_errors(meta, runs)
+    att = fit_attitude_errors(meta, runs, wander)
     params = {
         "tau_xy_s": round(tau_xy, 3),
         "tau_z_s": round(tau_z, 3),
@@ -248,6 +258,7 @@ def fit(path: Path = RECORDING) -> dict[str, Any]:
     }
     return {
         "recording": str(path.relative_to(ROOT) if path.is_relative_to(ROOT) else path),
+        "wander_segment": wander,
         "params": params,
         "estimate_noise": fit_estimate_error(meta),
         "thrust_gain": drag["thrust_gain"],
@@ -407,9 +418,16 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--recording", type=Path, default=RECORDING)
     ap.add_argument("--seeds", type=int, default=64, help="vehicles flown per experiment")
+    ap.add_argument(
+        "--wander",
+        choices=("ekf_hover", "zero_accel"),
+        default="ekf_hover",
+        help="segment the tilt error's wander is fitted in: the 60 s position hold (the default "
+        "profile's) or the 30 s of zero acceleration, which is how followers fly",
+    )
     ap.add_argument("--json", type=Path, help="also write the numbers here")
     args = ap.parse_args(argv)
-    f = fit(args.recording)
+    f = fit(args.recording, args.wander)
     params = Px4SihParams(**f["params"])
     ours = profile_numbers(params, args.seeds, recorded_initial_velocities(args.recording))
     rec = recorded_numbers(args.recording)
