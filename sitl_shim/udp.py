@@ -28,6 +28,7 @@ from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from sitl_shim.mavlink_fast import FRAMER_OF
 from sitl_shim.signing import SignatureCheck
 
 log = logging.getLogger("sitl_shim.udp")
@@ -72,14 +73,20 @@ class MavlinkCodec:
 
     def encode(self, msg: Any) -> bytes | None:
         """Frame ``msg`` with our ids and the next sequence number; None (counted) if the
-        message cannot be packed (e.g. a value out of its field's range)."""
+        message cannot be packed (e.g. a value out of its field's range). The telemetry
+        types go through ``sitl_shim.mavlink_fast`` (the same bytes, a fraction of the CPU)."""
+        tx = self._tx
+        framer = FRAMER_OF.get(type(msg))
         try:
-            buf = bytes(msg.pack(self._tx))
+            if framer is not None and not tx.signing.sign_outgoing:
+                buf = framer.frame(msg, tx.seq, tx.srcSystem, tx.srcComponent)
+            else:
+                buf = bytes(msg.pack(tx))
         except Exception as exc:  # struct.error, TypeError, ... from a bad field value
             self.stats["tx_errors"] += 1
             log.debug("cannot pack %s: %s", getattr(msg, "name", msg), exc)
             return None
-        self._tx.seq = (self._tx.seq + 1) % 256
+        tx.seq = (tx.seq + 1) % 256
         self.stats["tx_msgs"] += 1
         return buf
 
