@@ -596,7 +596,8 @@ class Shim:
             msgs = v.telemetry_due(now_s)
             if msgs:
                 self.endpoints[i].send(msgs)
-                if any(m.id == mavlink.MAVLINK_MSG_ID_HEARTBEAT for m in msgs):
+                # by type: HIGHRES_IMU's field ``id`` (0) would pass for a heartbeat's msg id
+                if any(isinstance(m, mavlink.MAVLink_heartbeat_message) for m in msgs):
                     self._last_hb_wall[i] = time.monotonic()
 
     def _status(self, snaps: Mapping[int, Any]) -> bytes:

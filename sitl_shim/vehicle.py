@@ -74,6 +74,7 @@ from sitl_shim.quadrotor import (
 )
 
 FloatArray = NDArray[np.float64]
+_Vec3 = tuple[float, float, float]
 
 COMPID = 1
 FORCE_MAGIC = 21196
@@ -124,6 +125,7 @@ DEFAULT_RATES_HZ: dict[int, float] = {
 # PX4 SITL's default home (Zurich), for GLOBAL_POSITION_INT / HOME_POSITION
 HOME_LAT_DEG, HOME_LON_DEG, HOME_ALT_M = 47.397742, 8.545594, 488.0
 _M_PER_DEG_LAT = 111_320.0
+_M_PER_DEG_LON = _M_PER_DEG_LAT * math.cos(math.radians(HOME_LAT_DEG))
 
 
 # manual modes: without RC (the shim has none) PX4 descends and lands in them
@@ -270,6 +272,7 @@ class Vehicle:
         self._yaw_target: float | None = None
         self._intervals_s: dict[int, float] = {k: 1.0 / v for k, v in DEFAULT_RATES_HZ.items()}
         self._next_due_s: dict[int, float] = {k: 0.0 for k in DEFAULT_RATES_HZ}
+        self._next_any_s = 0.0  # the earliest next_due of an enabled stream (_reschedule)
         self._prev_att = (0.0, 0.0, yaw_rad)
         self._rates = (0.0, 0.0, 0.0)
 
@@ -489,6 +492,7 @@ class Vehicle:
         self._limits_cache = None
         self._intervals_s = {k: 1.0 / v for k, v in DEFAULT_RATES_HZ.items()}
         self._next_due_s = {k: now_s for k in DEFAULT_RATES_HZ}
+        self._reschedule()
         self._yaw_target = None
         self._update_nav(now_s)
 
@@ -506,6 +510,7 @@ class Vehicle:
         else:
             self._intervals_s[msg_id] = max(interval_us * 1e-6, 1e-3)
         self._next_due_s[msg_id] = now_s
+        self._reschedule()
         return Result.ACCEPTED
 
     def _cmd_get_interval(self, msg: Any, p: list[float]) -> list[MAVLink_message]:
@@ -821,19 +826,31 @@ class Vehicle:
 
     def telemetry_due(self, now_s: float) -> list[MAVLink_message]:
         """Messages whose stream interval elapsed at ``now_s`` (at most one per stream)."""
+        if now_s < self._next_any_s:  # the common case: called every 1 ms tick
+            return []
         out: list[MAVLink_message] = []
+        due = self._next_due_s
         try:
             for mid, iv in self._intervals_s.items():
-                if math.isinf(iv) or now_s < self._next_due_s[mid]:
+                if math.isinf(iv) or now_s < due[mid]:
                     continue
-                nxt = self._next_due_s[mid] + iv
-                self._next_due_s[mid] = nxt if nxt > now_s else now_s + iv
+                nxt = due[mid] + iv
+                due[mid] = nxt if nxt > now_s else now_s + iv
                 msg = self.build(mid, now_s)
                 if msg is not None:
                     out.append(msg)
         except Exception:
             self._count("telemetry_error")
+        self._reschedule()
         return out
+
+    def _reschedule(self) -> None:
+        """``_next_any_s``: when ``telemetry_due`` next has anything to send."""
+        due = self._next_due_s
+        self._next_any_s = min(
+            (due[mid] for mid, iv in self._intervals_s.items() if not math.isinf(iv)),
+            default=math.inf,
+        )
 
     def _base_mode(self) -> int:
         """PX4's base_mode: CUSTOM_MODE_ENABLED plus the flags of its control mode (measured:
@@ -884,9 +901,6 @@ class Vehicle:
         boot_s = now_s - self.boot_s
         tbm = round(boot_s * 1000) & 0xFFFFFFFF
         tus = round(boot_s * 1e6)
-        p_est, v_est = self.estimated_state()
-        p_ned = enu_to_ned(p_est - self.home_enu_m)  # local frame: origin at home
-        v_ned = enu_to_ned(v_est)
         rr, pr, yr = self._rates
         if msg_id == mavlink2.MAVLINK_MSG_ID_HEARTBEAT:
             return mavlink2.MAVLink_heartbeat_message(
@@ -908,7 +922,8 @@ class Vehicle:
             )
         if msg_id == mavlink2.MAVLINK_MSG_ID_HIGHRES_IMU:
             # specific force in body FRD (yaw-rotated only; small-angle approximation)
-            f_ned = enu_to_ned(m.acc_enu_m_s2) - np.array([0.0, 0.0, G_M_S2])
+            acc = m.acc_enu_m_s2.tolist()
+            f_ned = (acc[1], acc[0], -acc[2] - G_M_S2)
             c, s = math.cos(m.yaw_rad), math.sin(m.yaw_rad)
             fx, fy = c * f_ned[0] + s * f_ned[1], -s * f_ned[0] + c * f_ned[1]
             return mavlink2.MAVLink_highres_imu_message(
@@ -924,14 +939,16 @@ class Vehicle:
                 0.4,
                 1013.25,
                 0.0,
-                HOME_ALT_M + m.pos_enu_m[2],
+                HOME_ALT_M + float(m.pos_enu_m[2]),
                 25.0,
                 0x1FFF,
                 0,
             )
         if msg_id == mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
+            _, p_ned, v_ned = self._estimate_ned()
             return mavlink2.MAVLink_local_position_ned_message(tbm, *p_ned, *v_ned)
         if msg_id == mavlink2.MAVLINK_MSG_ID_ODOMETRY:
+            _, p_ned, v_ned = self._estimate_ned()
             nan21 = [math.nan] * 21
             # PX4: pose in LOCAL_FRD… reported as MAV_FRAME_LOCAL_NED, velocity in BODY_FRD
             c, s = math.cos(m.yaw_rad), math.sin(m.yaw_rad)
@@ -969,13 +986,14 @@ class Vehicle:
         if msg_id == mavlink2.MAVLINK_MSG_ID_TIMESYNC:
             return mavlink2.MAVLink_timesync_message(0, round((now_s - self.boot_s) * 1e9))
         if msg_id == mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
+            p_est, _, v_ned = self._estimate_ned()
             lat, lon = self._latlon(p_est)
             return mavlink2.MAVLink_global_position_int_message(
                 tbm,
                 lat,
                 lon,
                 round((HOME_ALT_M + p_est[2]) * 1000),
-                round((p_est[2] - self.home_enu_m[2]) * 1000),
+                round((p_est[2] - float(self.home_enu_m[2])) * 1000),
                 *(round(x * 100) for x in v_ned),
                 round(math.degrees(m.yaw_rad) % 360 * 100),
             )
@@ -1016,6 +1034,13 @@ class Vehicle:
                 [0] * 18,
             )
         return None
+
+    def _estimate_ned(self) -> tuple[list[float], _Vec3, _Vec3]:
+        """(position [ENU, scenario frame], position [NED, local frame: origin at home],
+        velocity [NED]) as the autopilot estimates them (floats: telemetry's hot path)."""
+        p_arr, v_arr = self.estimated_state()
+        p, v, h = p_arr.tolist(), v_arr.tolist(), self.home_enu_m.tolist()
+        return p, (p[1] - h[1], p[0] - h[0], -(p[2] - h[2])), (v[1], v[0], -v[2])
 
     def estimated_state(self) -> tuple[FloatArray, FloatArray]:
         """(position, velocity) as the autopilot estimates them [ENU, scenario frame]: the
@@ -1088,7 +1113,7 @@ class Vehicle:
         return mavlink2.MAV_LANDED_STATE_IN_AIR
 
     @staticmethod
-    def _latlon(p_enu: FloatArray) -> tuple[int, int]:
-        lat = HOME_LAT_DEG + p_enu[1] / _M_PER_DEG_LAT
-        lon = HOME_LON_DEG + p_enu[0] / (_M_PER_DEG_LAT * math.cos(math.radians(HOME_LAT_DEG)))
+    def _latlon(p_enu: Any) -> tuple[int, int]:
+        lat = HOME_LAT_DEG + float(p_enu[1]) / _M_PER_DEG_LAT
+        lon = HOME_LON_DEG + float(p_enu[0]) / _M_PER_DEG_LON
         return round(lat * 1e7), round(lon * 1e7)
