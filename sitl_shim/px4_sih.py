@@ -155,17 +155,29 @@ class Px4SihModel(QuadrotorModel):
             a = self.cmd_acc_enu_m_s2 - p.drag_per_s * self.vel_enu_m_s
             true_thrust = self.thrust_acc_enu_m_s2
         else:
-            a_cmd = self.accel_setpoint(ref, dt_s, lim)
-            self.cmd_acc_enu_m_s2 = a_cmd
+            a_cmd = self._accel_setpoint(ref, dt_s, lim)
+            self.cmd_acc_enu_m_s2 = np.array(a_cmd)
             if dt_s != self._alpha_dt:
                 a_xy = 1.0 - math.exp(-dt_s / p.tau_xy_s)
                 a_z = 1.0 - math.exp(-dt_s / p.tau_z_s)
                 self._alpha, self._alpha_dt = np.array([a_xy, a_xy, a_z]), dt_s
-            self.thrust_acc_enu_m_s2 = self.thrust_acc_enu_m_s2 + self._alpha * (
-                a_cmd - self.thrust_acc_enu_m_s2
-            )
-            true_thrust = self.true_accel_from_thrust(self.thrust_acc_enu_m_s2)
-            a = true_thrust + dist_enu_m_s2 - p.drag_per_s * self.vel_enu_m_s
+            # per axis on floats: the operations of the array form, bit for bit
+            al = self._alpha.tolist()
+            th = self.thrust_acc_enu_m_s2.tolist()
+            th = [th[i] + al[i] * (a_cmd[i] - th[i]) for i in range(3)]
+            self.thrust_acc_enu_m_s2 = np.array(th)
+            e0, e1 = self.tilt_error.value.tolist()
+            c, s = self._c, self._s
+            tt = [
+                c * th[0] - s * th[1] - e0,
+                s * th[0] + c * th[1] - e1,
+                th[2] + self.hover_bias_m_s2,
+            ]
+            d = np.asarray(dist_enu_m_s2, dtype=float).tolist()
+            v0 = self.vel_enu_m_s.tolist()
+            self._integrate([tt[i] + d[i] - p.drag_per_s * v0[i] for i in range(3)], dt_s)
+            self.roll_rad, self.pitch_rad = attitude_from_thrust(tt, self.yaw_rad)  # type: ignore[arg-type]
+            return
         v1 = self.vel_enu_m_s + a * dt_s
         self.pos_enu_m = self.pos_enu_m + 0.5 * (self.vel_enu_m_s + v1) * dt_s
         self.vel_enu_m_s = v1

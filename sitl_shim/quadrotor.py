@@ -134,7 +134,7 @@ def attitude_from_thrust(acc_enu_m_s2: FloatArray, yaw_rad: float) -> tuple[floa
     return roll, pitch
 
 
-def _limit_accel_list(a: list[float], lim: Limits) -> FloatArray:
+def _limit_accel_list(a: list[float], lim: Limits) -> list[float]:
     """``limit_accel`` on three floats (the hot path)."""
     az = min(max(a[2], -lim.acc_down_max_m_s2), lim.acc_up_max_m_s2)
     h_max = max(G_M_S2 + az, 0.0) * lim.tan_tilt_max
@@ -143,7 +143,7 @@ def _limit_accel_list(a: list[float], lim: Limits) -> FloatArray:
     if h > h_max:
         k = h_max / h if h > 0 else 0.0
         ax, ay = ax * k, ay * k
-    return np.array([ax, ay, az])
+    return [ax, ay, az]
 
 
 def limit_accel(a_enu_m_s2: FloatArray, lim: Limits) -> FloatArray:
@@ -168,6 +168,8 @@ class IdealModel:
         self.roll_rad = 0.0
         self.pitch_rad = 0.0
         self.yaw_rad = yaw_rad
+        self._decay_key: tuple[tuple[float, float, float], float] | None = None
+        self._decay_val: list[float] = []
 
     def step(self, ref: Reference, dist_enu_m_s2: FloatArray, dt_s: float, lim: Limits) -> None:
         p0, v0 = self.pos_enu_m, self.vel_enu_m_s
@@ -181,41 +183,77 @@ class IdealModel:
         if not (math.isfinite(rp[0]) or math.isfinite(rp[1]) or math.isfinite(rp[2])):
             self._step_no_position(rv, ra, dist_enu_m_s2, dt_s)
             return
-        p1, v1, a1 = p0.copy(), v0.copy(), np.zeros(3)
+        self._step_position(ref, dist_enu_m_s2, dt_s, lim)
+
+    def _decay(self, k: tuple[float, float, float], dt_s: float) -> list[float]:
+        """``np.exp(-k·dt)`` per axis, cached (numpy's exp: its last bit can differ from
+        ``math.exp``, and the results stay those of the array version)."""
+        key = (k, dt_s)
+        if self._decay_key != key:
+            self._decay_key = key
+            self._decay_val = np.exp(-np.array(k) * dt_s).tolist()
+        return self._decay_val
+
+    def _step_position(
+        self, ref: Reference, dist_enu_m_s2: FloatArray, dt_s: float, lim: Limits
+    ) -> None:
+        """A reference with position axes (Hold, takeoff, landing, position setpoints), per
+        axis in scalar arithmetic, the same operations as the array form in
+        ``tests/test_quadrotor.py`` (``ideal_step_reference``), which checks them bit for bit."""
+        isf = math.isfinite
+        p0, v0 = self.pos_enu_m.tolist(), self.vel_enu_m_s.tolist()
+        rp, rv, ra = ref.pos_m.tolist(), ref.vel_m_s.tolist(), ref.acc_m_s2.tolist()
+        d = np.asarray(dist_enu_m_s2, dtype=float).tolist()
         xy_max, up_max, dn_max = _vel_limits(ref, lim)
-        pos_ax = np.isfinite(ref.pos_m)
-        vel_ax = ~pos_ax & np.isfinite(ref.vel_m_s)
-        acc_ax = ~pos_ax & ~vel_ax & np.isfinite(ref.acc_m_s2)
-        none_ax = ~(pos_ax | vel_ax | acc_ax)
-        # acceleration axes: exact double integrator with the disturbance
-        if acc_ax.any():
-            a = ref.acc_m_s2 + dist_enu_m_s2
-            pa, va = double_integrator_step(p0, v0, a, dt_s)
-            p1[acc_ax], v1[acc_ax], a1[acc_ax] = pa[acc_ax], va[acc_ax], a[acc_ax]
-        # velocity axes (and uncommanded axes: zero velocity): ṗ = v exactly
-        v_cmd = np.where(vel_ax, ref.vel_m_s, 0.0)
-        kin = vel_ax | none_ax
-        p1[kin] = p0[kin] + v_cmd[kin] * dt_s
-        v1[kin] = v_cmd[kin]
-        # position axes: exact first-order P loop, speed-limited
-        if pos_ax.any():
-            k = np.array([lim.xy_p_per_s, lim.xy_p_per_s, lim.z_p_per_s])
-            v_ff = np.where(np.isfinite(ref.vel_m_s), ref.vel_m_s, 0.0)
-            p_sp = np.where(pos_ax, ref.pos_m, p0)
-            v_des = np.where(pos_ax, v_ff + k * (p_sp - p0), 0.0)
-            v_lim = _clamp_vel(v_des, xy_max, up_max, dn_max)
-            if float(np.max(np.abs(v_lim - v_des))) <= 1e-9:
-                pstar = p_sp + np.divide(v_ff, k, out=np.zeros(3), where=k > 0)
-                decay = np.exp(-k * dt_s)
-                pp = np.where(k > 0, pstar + (p0 - pstar) * decay, p0 + v_ff * dt_s)
-                vp = v_ff + k * (p_sp - pp)
+        pos_ax = [isf(x) for x in rp]
+        vel_ax = [not pos_ax[i] and isf(rv[i]) for i in range(3)]
+        acc_ax = [not pos_ax[i] and not vel_ax[i] and isf(ra[i]) for i in range(3)]
+        p1, v1, a1 = p0[:], v0[:], [0.0, 0.0, 0.0]
+        for i in range(3):
+            if acc_ax[i]:  # exact double integrator with the disturbance
+                a = ra[i] + d[i]
+                p1[i] = p0[i] + v0[i] * dt_s + 0.5 * a * dt_s * dt_s
+                v1[i] = v0[i] + a * dt_s
+                a1[i] = a
+            elif not pos_ax[i]:  # velocity axes (and uncommanded: zero velocity): ṗ = v
+                vc = rv[i] if vel_ax[i] else 0.0
+                p1[i] = p0[i] + vc * dt_s
+                v1[i] = vc
+        k = (lim.xy_p_per_s, lim.xy_p_per_s, lim.z_p_per_s)
+        v_ff = [x if isf(x) else 0.0 for x in rv]
+        p_sp = [rp[i] if pos_ax[i] else p0[i] for i in range(3)]
+        v_des = [v_ff[i] + k[i] * (p_sp[i] - p0[i]) if pos_ax[i] else 0.0 for i in range(3)]
+        v_lim = v_des[:]  # _clamp_vel
+        n = math.hypot(v_lim[0], v_lim[1])
+        if n > xy_max > 0:
+            f = xy_max / n
+            v_lim[0], v_lim[1] = v_lim[0] * f, v_lim[1] * f
+        elif xy_max <= 0:
+            v_lim[0] = v_lim[1] = 0.0
+        v_lim[2] = min(max(v_lim[2], -dn_max), up_max)
+        # NaN never compares true: the speed-limited branch, as np.max would give NaN
+        exact = all(abs(v_lim[i] - v_des[i]) <= 1e-9 for i in range(3))
+        decay = self._decay(k, dt_s) if exact else None
+        for i in range(3):
+            if not pos_ax[i]:
+                continue
+            if decay is not None:
+                if k[i] > 0:
+                    pstar = p_sp[i] + v_ff[i] / k[i]
+                    pp = pstar + (p0[i] - pstar) * decay[i]
+                else:
+                    pp = p0[i] + v_ff[i] * dt_s
+                p1[i], v1[i] = pp, v_ff[i] + k[i] * (p_sp[i] - pp)
             else:
-                pp = p0 + v_lim * dt_s
-                vp = v_lim
-            p1[pos_ax], v1[pos_ax] = pp[pos_ax], vp[pos_ax]
-        a1[~acc_ax] = (v1[~acc_ax] - v0[~acc_ax]) / dt_s if dt_s > 0 else 0.0
-        self.pos_enu_m, self.vel_enu_m_s, self.acc_enu_m_s2 = p1, v1, a1
-        self.roll_rad, self.pitch_rad = attitude_from_thrust(a1 - dist_enu_m_s2, self.yaw_rad)
+                p1[i], v1[i] = p0[i] + v_lim[i] * dt_s, v_lim[i]
+        for i in range(3):
+            if not acc_ax[i]:
+                a1[i] = (v1[i] - v0[i]) / dt_s if dt_s > 0 else 0.0
+        self.pos_enu_m = np.array(p1)
+        self.vel_enu_m_s = np.array(v1)
+        self.acc_enu_m_s2 = np.array(a1)
+        thrust = [a1[i] - d[i] for i in range(3)]
+        self.roll_rad, self.pitch_rad = attitude_from_thrust(thrust, self.yaw_rad)  # type: ignore[arg-type]
 
     def _step_no_position(
         self, rv: FloatArray, ra: FloatArray, dist: FloatArray, dt_s: float
@@ -271,11 +309,14 @@ class QuadrotorModel:
         self.vel_int_m_s2[:] = 0.0
 
     def accel_setpoint(self, ref: Reference, dt_s: float, lim: Limits) -> FloatArray:
-        """PX4-like cascade: position P → velocity PI (+ feed-forward) → limited acceleration.
-        (Scalar arithmetic: this runs for every vehicle at every physics step.)"""
-        p, v = self.pos_enu_m, self.vel_enu_m_s
+        """PX4-like cascade: position P → velocity PI (+ feed-forward) → limited acceleration."""
+        return np.array(self._accel_setpoint(ref, dt_s, lim))
+
+    def _accel_setpoint(self, ref: Reference, dt_s: float, lim: Limits) -> list[float]:
+        """``accel_setpoint`` in scalar arithmetic (every vehicle, every physics step)."""
+        p, v = self.pos_enu_m.tolist(), self.vel_enu_m_s.tolist()
         xy_max, up_max, dn_max = _vel_limits(ref, lim)
-        rp, rv, ra = ref.pos_m, ref.vel_m_s, ref.acc_m_s2
+        rp, rv, ra = ref.pos_m.tolist(), ref.vel_m_s.tolist(), ref.acc_m_s2.tolist()
         kp = (lim.xy_p_per_s, lim.xy_p_per_s, lim.z_p_per_s)
         kv = (lim.xy_vel_p_per_s, lim.xy_vel_p_per_s, lim.z_vel_p_per_s)
         ki = (lim.xy_vel_i_per_s2, lim.xy_vel_i_per_s2, lim.z_vel_i_per_s2)
@@ -284,11 +325,11 @@ class QuadrotorModel:
         v_des = [0.0, 0.0, 0.0]
         a_ff = [0.0, 0.0, 0.0]
         for i in range(3):
-            pi, vi, ai = float(rp[i]), float(rv[i]), float(ra[i])
+            pi, vi, ai = rp[i], rv[i], ra[i]
             vff = vi if math.isfinite(vi) else 0.0
             a_ff[i] = ai if math.isfinite(ai) else 0.0
             if math.isfinite(pi):
-                v_des[i] = vff + kp[i] * (pi - float(p[i]))
+                v_des[i] = vff + kp[i] * (pi - p[i])
             elif math.isfinite(vi):
                 kind[i], v_des[i] = 1, vff
             elif math.isfinite(ai):
@@ -303,17 +344,18 @@ class QuadrotorModel:
         elif xy_max <= 0:
             v_des[0] = v_des[1] = 0.0
         v_des[2] = min(max(v_des[2], -dn_max), up_max)
-        vint = self.vel_int_m_s2
+        vint = self.vel_int_m_s2.tolist()
         a = [0.0, 0.0, 0.0]
         for i in range(3):
             if kind[i] == 2:
                 vint[i] = 0.0
                 a[i] = a_ff[i]
                 continue
-            err = v_des[i] - float(v[i])
-            vi_new = float(vint[i]) + ki[i] * err * dt_s
+            err = v_des[i] - v[i]
+            vi_new = vint[i] + ki[i] * err * dt_s
             vint[i] = min(max(vi_new, -lim_i), lim_i)
-            a[i] = a_ff[i] + kv[i] * err + float(vint[i])
+            a[i] = a_ff[i] + kv[i] * err + vint[i]
+        self.vel_int_m_s2[:] = vint
         return _limit_accel_list(a, lim)
 
     def step(self, ref: Reference, dist_enu_m_s2: FloatArray, dt_s: float, lim: Limits) -> None:
@@ -323,23 +365,35 @@ class QuadrotorModel:
             self.thrust_acc_enu_m_s2 = self.cmd_acc_enu_m_s2.copy()
             a = self.cmd_acc_enu_m_s2 - qp.drag_per_s * self.vel_enu_m_s
         else:
-            a_cmd = self.accel_setpoint(ref, dt_s, lim)
-            self.cmd_acc_enu_m_s2 = a_cmd
+            a_cmd = self._accel_setpoint(ref, dt_s, lim)
+            self.cmd_acc_enu_m_s2 = np.array(a_cmd)
             alpha = 1.0 - math.exp(-dt_s / qp.tau_s)
-            self.thrust_acc_enu_m_s2 = self.thrust_acc_enu_m_s2 + alpha * (
-                a_cmd - self.thrust_acc_enu_m_s2
+            th = self.thrust_acc_enu_m_s2.tolist()
+            th = [th[i] + alpha * (a_cmd[i] - th[i]) for i in range(3)]
+            self.thrust_acc_enu_m_s2 = np.array(th)
+            bias = (0.0, 0.0, qp.hover_bias_m_s2)
+            d = np.asarray(dist_enu_m_s2, dtype=float).tolist()
+            v0 = self.vel_enu_m_s.tolist()
+            acc = [th[i] + bias[i] + d[i] - qp.drag_per_s * v0[i] for i in range(3)]
+            self._integrate(acc, dt_s)
+            self.roll_rad, self.pitch_rad = attitude_from_thrust(
+                self.thrust_acc_enu_m_s2, self.yaw_rad
             )
-            a = (
-                self.thrust_acc_enu_m_s2
-                + np.array([0.0, 0.0, qp.hover_bias_m_s2])
-                + dist_enu_m_s2
-                - qp.drag_per_s * self.vel_enu_m_s
-            )
+            return
         v1 = self.vel_enu_m_s + a * dt_s
         self.pos_enu_m = self.pos_enu_m + 0.5 * (self.vel_enu_m_s + v1) * dt_s
         self.vel_enu_m_s = v1
         self.acc_enu_m_s2 = a
         self.roll_rad, self.pitch_rad = attitude_from_thrust(self.thrust_acc_enu_m_s2, self.yaw_rad)
+
+    def _integrate(self, acc: list[float], dt_s: float) -> None:
+        """Trapezoidal position, Euler velocity, per axis on floats (the array form's
+        operations: ``v1 = v + a·dt``, ``p + 0.5·(v + v1)·dt``)."""
+        p, v = self.pos_enu_m.tolist(), self.vel_enu_m_s.tolist()
+        v1 = [v[i] + acc[i] * dt_s for i in range(3)]
+        self.pos_enu_m = np.array([p[i] + 0.5 * (v[i] + v1[i]) * dt_s for i in range(3)])
+        self.vel_enu_m_s = np.array(v1)
+        self.acc_enu_m_s2 = np.array(acc)
 
 
 class QuadrotorStack:

@@ -258,6 +258,9 @@ class Vehicle:
         self.setpoint: Setpoint | None = None
         self._sp_times: deque[float] = deque(maxlen=2)
         self.t_s = 0.0
+        self._nav_key: tuple[CommanderState, bool, bool, int] | None = None
+        self._ref_key: Setpoint | tuple[float, ...] | None = None  # _reference's cache
+        self._ref_val: Reference | None = None
         self.nav = nav_state(self.cmdr, self._facts(0.0))
         self._hold_enu_m = start.copy()
         self._land_xy_m = start[:2].copy()
@@ -305,7 +308,14 @@ class Vehicle:
         return result
 
     def _update_nav(self, now_s: float) -> None:
-        facts = self._facts(now_s)
+        lost = self.offboard_lost(now_s)
+        key = (self.cmdr, self.landed, lost, int(self.params.get("COM_OBL_RC_ACT")))
+        if key == self._nav_key:  # the same inputs left everything as it was last time
+            return
+        facts = Facts(
+            landed=key[1], offboard_stream=not lost, offboard_lost=lost, obl_action=key[3]
+        )
+        nav_before = self.nav
         if failsafe_wants_disarm(self.cmdr, facts):
             self.cmdr, _, _ = transition(self.cmdr, Event(Ev.FORCE_DISARM), facts)
             self._count("failsafe_disarm")
@@ -323,6 +333,8 @@ class Vehicle:
             if self.cmdr.armed and nav != self.cmdr.intended:
                 self._count("failsafe")
         self.nav = nav
+        # a pure function of these inputs: with them unchanged, the next call does nothing too
+        self._nav_key = key if (self.cmdr is key[0] and nav == nav_before) else None
 
     def _enter(self, nav: NavState) -> None:
         p = self.estimated_state()[0]  # PX4 captures its estimate
@@ -648,7 +660,11 @@ class Vehicle:
             return None if self.landed else Reference(motors_off=True)
         if nav == NavState.OFFBOARD and self.setpoint is not None:
             sp = self.setpoint  # its position is in the local frame (origin: home)
-            return Reference(sp.pos_enu_m + self.home_enu_m, sp.vel_enu_m_s, sp.acc_enu_m_s2)
+            if self._ref_key is not sp:  # one Reference per setpoint (nothing mutates either)
+                ref = Reference(sp.pos_enu_m + self.home_enu_m, sp.vel_enu_m_s, sp.acc_enu_m_s2)
+                self._ref_key, self._ref_val = sp, ref
+            assert self._ref_val is not None
+            return self._ref_val
         if self.landed and nav != NavState.AUTO_TAKEOFF:
             return None  # Hold/Land/RTL on the ground: idle
         if nav == NavState.AUTO_TAKEOFF:
@@ -684,7 +700,12 @@ class Vehicle:
                 np.array([v_xy[0], v_xy[1], math.nan]),
             )
         # AUTO_LOITER and anything else: hold the captured position
-        return Reference(self._hold_enu_m.copy())
+        hold = tuple(self._hold_enu_m.tolist())
+        key = self._ref_key
+        if not (isinstance(key, tuple) and key == hold):  # (changes in place at takeoff's end)
+            self._ref_key, self._ref_val = hold, Reference(self._hold_enu_m.copy())
+        assert self._ref_val is not None
+        return self._ref_val
 
     def _update_yaw(self, dt_s: float) -> None:
         sp = self.setpoint
@@ -760,9 +781,12 @@ class Vehicle:
             self._event(Ev.AUTO_DISARM, now_s)
             self._count("auto_disarm")
         att = (m.roll_rad, m.pitch_rad, m.yaw_rad)
-        self._rates = tuple(  # type: ignore[assignment]
-            ((a - b + math.pi) % (2 * math.pi) - math.pi) / dt_s
-            for a, b in zip(att, self._prev_att, strict=True)
+        r0, p0, y0 = self._prev_att
+        pi, tau = math.pi, 2 * math.pi
+        self._rates = (
+            ((att[0] - r0 + pi) % tau - pi) / dt_s,
+            ((att[1] - p0 + pi) % tau - pi) / dt_s,
+            ((att[2] - y0 + pi) % tau - pi) / dt_s,
         )
         self._prev_att = att
 

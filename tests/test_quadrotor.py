@@ -170,3 +170,75 @@ def test_stack_equals_the_models_one_by_one() -> None:
     np.testing.assert_allclose(
         stack.thrust_acc_enu_m_s2, [m.thrust_acc_enu_m_s2 for m in models], atol=1e-9
     )
+
+
+def ideal_step_reference(
+    p0: np.ndarray, v0: np.ndarray, ref: Reference, dist: np.ndarray, dt_s: float, lim: Limits
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``IdealModel.step`` for a reference with position axes, in the array form it had before
+    it moved to scalar arithmetic: (p, v, a, thrust) after one step."""
+    from sitl_shim.dynamics import double_integrator_step
+    from sitl_shim.quadrotor import _clamp_vel, _vel_limits
+
+    p1, v1, a1 = p0.copy(), v0.copy(), np.zeros(3)
+    xy_max, up_max, dn_max = _vel_limits(ref, lim)
+    pos_ax = np.isfinite(ref.pos_m)
+    vel_ax = ~pos_ax & np.isfinite(ref.vel_m_s)
+    acc_ax = ~pos_ax & ~vel_ax & np.isfinite(ref.acc_m_s2)
+    none_ax = ~(pos_ax | vel_ax | acc_ax)
+    if acc_ax.any():
+        a = ref.acc_m_s2 + dist
+        pa, va = double_integrator_step(p0, v0, a, dt_s)
+        p1[acc_ax], v1[acc_ax], a1[acc_ax] = pa[acc_ax], va[acc_ax], a[acc_ax]
+    v_cmd = np.where(vel_ax, ref.vel_m_s, 0.0)
+    kin = vel_ax | none_ax
+    p1[kin] = p0[kin] + v_cmd[kin] * dt_s
+    v1[kin] = v_cmd[kin]
+    k = np.array([lim.xy_p_per_s, lim.xy_p_per_s, lim.z_p_per_s])
+    v_ff = np.where(np.isfinite(ref.vel_m_s), ref.vel_m_s, 0.0)
+    p_sp = np.where(pos_ax, ref.pos_m, p0)
+    v_des = np.where(pos_ax, v_ff + k * (p_sp - p0), 0.0)
+    v_lim = _clamp_vel(v_des, xy_max, up_max, dn_max)
+    if float(np.max(np.abs(v_lim - v_des))) <= 1e-9:
+        pstar = p_sp + np.divide(v_ff, k, out=np.zeros(3), where=k > 0)
+        decay = np.exp(-k * dt_s)
+        pp = np.where(k > 0, pstar + (p0 - pstar) * decay, p0 + v_ff * dt_s)
+        vp = v_ff + k * (p_sp - pp)
+    else:
+        pp = p0 + v_lim * dt_s
+        vp = v_lim
+    p1[pos_ax], v1[pos_ax] = pp[pos_ax], vp[pos_ax]
+    a1[~acc_ax] = (v1[~acc_ax] - v0[~acc_ax]) / dt_s if dt_s > 0 else 0.0
+    return p1, v1, a1, a1 - dist
+
+
+def test_ideal_position_step_is_bit_identical_to_the_array_form() -> None:
+    """The scalar form of the ideal model's position path (Hold, takeoff, landing, position
+    setpoints) gives the array form's numbers bit for bit: mixed axes, speed limits active or
+    not, vertical speed bounds, several gains and steps."""
+    from sitl_shim.quadrotor import IdealModel
+
+    rng = np.random.default_rng(5)
+    for k in range(3000):
+        pos = rng.uniform(-30, 30, 3)
+        pos[rng.random(3) < 0.3] = math.nan
+        if not np.isfinite(pos).any():
+            pos[k % 3] = rng.uniform(-30, 30)
+        vel = rng.uniform(-3, 3, 3)
+        vel[rng.random(3) < 0.5] = math.nan
+        acc = rng.uniform(-2, 2, 3)
+        acc[rng.random(3) < 0.5] = math.nan
+        up = math.inf if k % 3 else float(rng.uniform(0, 1.5))
+        ref = Reference(pos, vel, acc, vel_up_max_m_s=up, vel_dn_max_m_s=math.inf)
+        lim = Limits(xy_p_per_s=(0.95, 0.5, 2.0)[k % 3], xy_vel_max_m_s=(12.0, 2.0, 0.5)[k % 3])
+        dt = (0.004, 0.001, 0.013)[k % 3]
+        dist = rng.uniform(-0.5, 0.5, 3)
+        m = IdealModel(rng.uniform(-30, 30, 3), float(rng.uniform(-3, 3)))
+        m.vel_enu_m_s = rng.uniform(-2, 2, 3)
+        p0, v0 = m.pos_enu_m.copy(), m.vel_enu_m_s.copy()
+        m.step(ref, dist, dt, lim)
+        p1, v1, a1, thrust = ideal_step_reference(p0, v0, ref, dist, dt, lim)
+        assert m.pos_enu_m.tobytes() == p1.tobytes(), k
+        assert m.vel_enu_m_s.tobytes() == v1.tobytes(), k
+        assert m.acc_enu_m_s2.tobytes() == a1.tobytes(), k
+        assert (m.roll_rad, m.pitch_rad) == attitude_from_thrust(thrust, m.yaw_rad), k
