@@ -205,54 +205,60 @@ class IdealModel:
         rp, rv, ra = ref.pos_m.tolist(), ref.vel_m_s.tolist(), ref.acc_m_s2.tolist()
         d = np.asarray(dist_enu_m_s2, dtype=float).tolist()
         xy_max, up_max, dn_max = _vel_limits(ref, lim)
-        pos_ax = [isf(x) for x in rp]
-        vel_ax = [not pos_ax[i] and isf(rv[i]) for i in range(3)]
-        acc_ax = [not pos_ax[i] and not vel_ax[i] and isf(ra[i]) for i in range(3)]
+        k = (lim.xy_p_per_s, lim.xy_p_per_s, lim.z_p_per_s)
         p1, v1, a1 = p0[:], v0[:], [0.0, 0.0, 0.0]
-        for i in range(3):
-            if acc_ax[i]:  # exact double integrator with the disturbance
+        pos_ax = [False, False, False]
+        acc_ax = [False, False, False]
+        v_ff, p_sp, v_des = [0.0, 0.0, 0.0], p0[:], [0.0, 0.0, 0.0]
+        for i in (0, 1, 2):
+            rpi, rvi = rp[i], rv[i]
+            v_ff[i] = rvi if isf(rvi) else 0.0
+            if isf(rpi):  # position axis: below
+                pos_ax[i] = True
+                p_sp[i] = rpi
+                v_des[i] = v_ff[i] + k[i] * (rpi - p0[i])
+            elif isf(rvi):  # velocity axis: ṗ = v exactly
+                p1[i], v1[i] = p0[i] + rvi * dt_s, rvi
+            elif isf(ra[i]):  # acceleration axis: exact double integrator with Δ
+                acc_ax[i] = True
                 a = ra[i] + d[i]
                 p1[i] = p0[i] + v0[i] * dt_s + 0.5 * a * dt_s * dt_s
                 v1[i] = v0[i] + a * dt_s
                 a1[i] = a
-            elif not pos_ax[i]:  # velocity axes (and uncommanded: zero velocity): ṗ = v
-                vc = rv[i] if vel_ax[i] else 0.0
-                p1[i] = p0[i] + vc * dt_s
-                v1[i] = vc
-        k = (lim.xy_p_per_s, lim.xy_p_per_s, lim.z_p_per_s)
-        v_ff = [x if isf(x) else 0.0 for x in rv]
-        p_sp = [rp[i] if pos_ax[i] else p0[i] for i in range(3)]
-        v_des = [v_ff[i] + k[i] * (p_sp[i] - p0[i]) if pos_ax[i] else 0.0 for i in range(3)]
-        v_lim = v_des[:]  # _clamp_vel
-        n = math.hypot(v_lim[0], v_lim[1])
+            else:  # uncommanded: zero velocity
+                p1[i], v1[i] = p0[i] + 0.0 * dt_s, 0.0
+        # position axes: exact first-order P loop, speed-limited (_clamp_vel)
+        lx, ly, lz = v_des
+        n = math.hypot(lx, ly)
         if n > xy_max > 0:
             f = xy_max / n
-            v_lim[0], v_lim[1] = v_lim[0] * f, v_lim[1] * f
+            lx, ly = lx * f, ly * f
         elif xy_max <= 0:
-            v_lim[0] = v_lim[1] = 0.0
-        v_lim[2] = min(max(v_lim[2], -dn_max), up_max)
+            lx = ly = 0.0
+        lz = min(max(lz, -dn_max), up_max)
+        v_lim = (lx, ly, lz)
         # NaN never compares true: the speed-limited branch, as np.max would give NaN
-        exact = all(abs(v_lim[i] - v_des[i]) <= 1e-9 for i in range(3))
+        exact = (
+            abs(lx - v_des[0]) <= 1e-9 and abs(ly - v_des[1]) <= 1e-9 and abs(lz - v_des[2]) <= 1e-9
+        )
         decay = self._decay(k, dt_s) if exact else None
-        for i in range(3):
-            if not pos_ax[i]:
-                continue
-            if decay is not None:
-                if k[i] > 0:
-                    pstar = p_sp[i] + v_ff[i] / k[i]
-                    pp = pstar + (p0[i] - pstar) * decay[i]
+        for i in (0, 1, 2):
+            if pos_ax[i]:
+                if decay is None:
+                    p1[i], v1[i] = p0[i] + v_lim[i] * dt_s, v_lim[i]
                 else:
-                    pp = p0[i] + v_ff[i] * dt_s
-                p1[i], v1[i] = pp, v_ff[i] + k[i] * (p_sp[i] - pp)
-            else:
-                p1[i], v1[i] = p0[i] + v_lim[i] * dt_s, v_lim[i]
-        for i in range(3):
+                    if k[i] > 0:
+                        pstar = p_sp[i] + v_ff[i] / k[i]
+                        pp = pstar + (p0[i] - pstar) * decay[i]
+                    else:
+                        pp = p0[i] + v_ff[i] * dt_s
+                    p1[i], v1[i] = pp, v_ff[i] + k[i] * (p_sp[i] - pp)
             if not acc_ax[i]:
                 a1[i] = (v1[i] - v0[i]) / dt_s if dt_s > 0 else 0.0
         self.pos_enu_m = np.array(p1)
         self.vel_enu_m_s = np.array(v1)
         self.acc_enu_m_s2 = np.array(a1)
-        thrust = [a1[i] - d[i] for i in range(3)]
+        thrust = (a1[0] - d[0], a1[1] - d[1], a1[2] - d[2])
         self.roll_rad, self.pitch_rad = attitude_from_thrust(thrust, self.yaw_rad)  # type: ignore[arg-type]
 
     def _step_no_position(
