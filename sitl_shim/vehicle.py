@@ -854,18 +854,25 @@ class Vehicle:
             return []
         out: list[MAVLink_message] = []
         due = self._next_due_s
+        first = math.inf  # the next due time of an enabled stream (what _reschedule computes)
         try:
             for mid, iv in self._intervals_s.items():
-                if math.isinf(iv) or now_s < due[mid]:
+                if math.isinf(iv):
                     continue
-                nxt = due[mid] + iv
-                due[mid] = nxt if nxt > now_s else now_s + iv
-                msg = self.build(mid, now_s)
-                if msg is not None:
-                    out.append(msg)
+                t = due[mid]
+                if now_s >= t:
+                    nxt = t + iv
+                    t = due[mid] = nxt if nxt > now_s else now_s + iv
+                    msg = self.build(mid, now_s)
+                    if msg is not None:
+                        out.append(msg)
+                if t < first:
+                    first = t
         except Exception:
             self._count("telemetry_error")
-        self._reschedule()
+            self._reschedule()
+            return out
+        self._next_any_s = first
         return out
 
     def _reschedule(self) -> None:
