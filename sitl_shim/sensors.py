@@ -127,10 +127,13 @@ class BearingSensors:
         frames, true attitudes: body FRD → NED matrices); frames are also queued for ``due``.
         A vehicle whose position (or attitude) is missing or non-finite gives no frame."""
         frames: list[BearingFrame] = []
+        # which positions are usable, once per vehicle (not once per vehicle and neighbour)
+        finite = {k: _all_finite(p) for k, p in pos_enu_m.items()}
         for i, js in self.neighbours.items():
             p_i = pos_enu_m.get(i)
-            if p_i is None or not np.all(np.isfinite(p_i)):
+            if p_i is None or not finite[i]:
                 continue
+            p_i = np.asarray(p_i, dtype=float)
             rot: FloatArray | None = None
             if self.body:
                 att = None if attitude_ned_frd is None else attitude_ned_frd.get(i)
@@ -143,10 +146,10 @@ class BearingSensors:
             vecs: list[FloatArray] = []
             for j in js:
                 p_j = pos_enu_m.get(j)
-                if p_j is None or not np.all(np.isfinite(p_j)):
+                if p_j is None or not finite[j]:
                     continue
-                d = np.asarray(p_j, dtype=float) - np.asarray(p_i, dtype=float)
-                r = float(np.linalg.norm(d))
+                d = np.asarray(p_j, dtype=float) - p_i
+                r = math.sqrt(float(d.dot(d)))  # = np.linalg.norm(d), without its dispatch
                 if r < 1e-9:
                     continue
                 if self.spec.max_range_m is not None and r > self.spec.max_range_m:
@@ -194,6 +197,13 @@ class BearingSensors:
 
 # ---------------------------------------------------------------------------------------
 # payload
+
+
+def _all_finite(p: Any) -> bool:
+    try:
+        return all(math.isfinite(x) for x in np.asarray(p, dtype=float).reshape(-1).tolist())
+    except (TypeError, ValueError):
+        return False
 
 
 def encode_frame(frame: BearingFrame) -> bytes:

@@ -444,7 +444,8 @@ class Shim:
             if o.record_path is not None and wall - last_write >= o.record_every_s:
                 last_write = wall
                 self._write_record_soon()
-            gates = {i: v.gate_state() for i, v in self.vehicles.items()}
+            # which vehicles the lockstep gate waits for (realtime never gates: not needed)
+            gates = {i: v.gate_state() for i, v in self.vehicles.items()} if o.lockstep else {}
             gated = [i for i, (g, _) in gates.items() if g]
             if self.clock.gate is not None:
                 last_sp = {i: ms for i, (_, ms) in gates.items()}
