@@ -310,6 +310,8 @@ class QuadrotorModel:
         self.roll_rad = 0.0
         self.pitch_rad = 0.0
         self.yaw_rad = yaw_rad
+        self._gains_of: Limits | None = None
+        self._gains: tuple[tuple[float, float, float], ...] = ()
 
     def reset_integrator(self) -> None:
         self.vel_int_m_s2[:] = 0.0
@@ -323,9 +325,14 @@ class QuadrotorModel:
         p, v = self.pos_enu_m.tolist(), self.vel_enu_m_s.tolist()
         xy_max, up_max, dn_max = _vel_limits(ref, lim)
         rp, rv, ra = ref.pos_m.tolist(), ref.vel_m_s.tolist(), ref.acc_m_s2.tolist()
-        kp = (lim.xy_p_per_s, lim.xy_p_per_s, lim.z_p_per_s)
-        kv = (lim.xy_vel_p_per_s, lim.xy_vel_p_per_s, lim.z_vel_p_per_s)
-        ki = (lim.xy_vel_i_per_s2, lim.xy_vel_i_per_s2, lim.z_vel_i_per_s2)
+        if self._gains_of is not lim:  # Limits are frozen: their gains per axis, once
+            self._gains_of = lim
+            self._gains = (
+                (lim.xy_p_per_s, lim.xy_p_per_s, lim.z_p_per_s),
+                (lim.xy_vel_p_per_s, lim.xy_vel_p_per_s, lim.z_vel_p_per_s),
+                (lim.xy_vel_i_per_s2, lim.xy_vel_i_per_s2, lim.z_vel_i_per_s2),
+            )
+        kp, kv, ki = self._gains
         lim_i = self.params.vel_int_limit_m_s2
         kind = [0, 0, 0]  # 0 position, 1 velocity, 2 acceleration (or nothing: hold velocity 0)
         v_des = [0.0, 0.0, 0.0]

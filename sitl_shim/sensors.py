@@ -207,7 +207,44 @@ def _all_finite(p: Any) -> bool:
 
 
 def encode_frame(frame: BearingFrame) -> bytes:
-    """The versioned JSON payload of a frame (docs/interfaces.md)."""
+    """The versioned JSON payload of a frame (docs/interfaces.md): the bytes of
+    ``encode_frame_json``, written directly (every vehicle, every frame); non-finite
+    components or unusual ids and frame names go through ``json``."""
+    f = frame
+    try:
+        items = [(j, round(g[0], 9), round(g[1], 9), round(g[2], 9)) for j, g in f.bearings.items()]
+        plain = (
+            type(f.id) is int
+            and type(f.seq) is int
+            and type(f.t_ms) is int
+            and f.frame in ("ENU", "body")
+            and all(type(j) is int and _finite3(x, y, z) for j, x, y, z in items)
+        )
+    except (TypeError, IndexError):
+        plain = False
+    if not plain:
+        return encode_frame_json(frame)
+    # json writes ints as str(), floats as float.__repr__, keys as strings
+    body = ",".join(f'"{j}":[{x!r},{y!r},{z!r}]' for j, x, y, z in items)
+    return (
+        f'{{"v":{PAYLOAD_VERSION},"id":{f.id},"seq":{f.seq},"t_s":{f.t_ms / 1000.0!r},'
+        f'"frame":"{f.frame}","bearings":{{{body}}}}}'
+    ).encode()
+
+
+def _finite3(x: Any, y: Any, z: Any) -> bool:
+    return (
+        type(x) is float
+        and type(y) is float
+        and type(z) is float
+        and math.isfinite(x)
+        and math.isfinite(y)
+        and math.isfinite(z)
+    )
+
+
+def encode_frame_json(frame: BearingFrame) -> bytes:
+    """``encode_frame`` through ``json`` (the reference form)."""
     doc = {
         "v": PAYLOAD_VERSION,
         "id": frame.id,

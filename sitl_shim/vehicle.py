@@ -140,8 +140,11 @@ def ned_to_enu(v: FloatArray) -> FloatArray:
     return np.array([v[1], v[0], -v[2]], dtype=float)
 
 
+_NAN3 = (math.nan, math.nan, math.nan)
+
+
 def _nan3() -> FloatArray:
-    return np.full(3, math.nan)
+    return np.array(_NAN3)
 
 
 @dataclass(frozen=True)

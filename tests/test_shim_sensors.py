@@ -123,3 +123,33 @@ def test_payload_round_trip_and_schema() -> None:
 def test_bad_payloads_name_the_field(payload: bytes, field: str) -> None:
     with pytest.raises(PayloadError, match=rf"^{field}:"):
         decode_frame(payload)
+
+
+def test_encode_frame_writes_the_bytes_json_writes() -> None:
+    """The hand-written payload equals ``json.dumps`` of the same document byte for byte:
+    random unit vectors, negative zero, tiny components, no bearings, both frame kinds, and
+    non-finite components (which go through json)."""
+    from sitl_shim.sensors import BearingFrame, encode_frame, encode_frame_json
+
+    rng = np.random.default_rng(8)
+    for k in range(2000):
+        n = int(rng.integers(0, 6))
+        g = rng.normal(size=(n, 3))
+        g /= np.linalg.norm(g, axis=1, keepdims=True) if n else 1.0
+        if k % 5 == 0 and n:
+            g[0] = (-0.0, 1e-12, -1.0)
+        bearings = {
+            int(j): (float(a), float(b), float(c))
+            for j, (a, b, c) in zip(rng.choice(250, n, replace=False), g, strict=True)
+        }
+        if k % 97 == 0 and n:
+            bearings[next(iter(bearings))] = (math.nan, 0.0, 1.0)
+        fr = BearingFrame(
+            int(rng.integers(1, 250)),
+            k,
+            int(rng.integers(0, 10**9)),
+            0,
+            bearings,
+            ("ENU", "body")[k % 2],
+        )
+        assert encode_frame(fr) == encode_frame_json(fr), k
