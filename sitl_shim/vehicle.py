@@ -141,6 +141,8 @@ def ned_to_enu(v: FloatArray) -> FloatArray:
 
 
 _NAN3 = (math.nan, math.nan, math.nan)
+_ZERO3 = np.zeros(3)  # shared: no disturbance (read-only)
+_ZERO3.flags.writeable = False
 
 
 def _nan3() -> FloatArray:
@@ -656,7 +658,6 @@ class Vehicle:
     def _reference(self) -> Reference | None:
         """What the flight controller tracks in the current mode (on its estimate, see
         ``_on_estimate``); None = stay on the ground."""
-        p = self.estimated_state()[0]
         nav = self.nav
         motors_on = self.cmdr.armed and nav != NavState.TERMINATION
         if not motors_on:
@@ -685,12 +686,14 @@ class Vehicle:
             # a manual mode without RC (the offboard-loss failsafe's Position mode) descends
             xy = self._land_xy_m if nav != NavState.AUTO_RTL else self.home_enu_m[:2]
             v_dn = self.params.get("MPC_LAND_SPEED")
+            p = self.estimated_state()[0]
             if nav == NavState.AUTO_LAND and p[2] - self.home_enu_m[2] < LAND_CRAWL_ALT_M:
                 v_dn = min(v_dn, LAND_CRAWL_M_S)
             return Reference(
                 np.array([xy[0], xy[1], math.nan]), np.array([math.nan, math.nan, -v_dn])
             )
         if nav == NavState.AUTO_RTL:
+            p = self.estimated_state()[0]
             d = self.home_enu_m[:2] - p[:2]
             dist = float(np.hypot(*d))
             if dist <= RTL_ACCEPT_M:
@@ -753,13 +756,17 @@ class Vehicle:
             m.roll_rad = m.pitch_rad = 0.0
             self._dist = np.zeros(3)
         else:
-            in_flight = not self.landed or m.pos_enu_m[2] > 0
-            dist = np.zeros(3)
-            if self.disturbance is not None and in_flight and not ref.motors_off:
+            dist = _ZERO3
+            if (
+                self.disturbance is not None
+                and (not self.landed or m.pos_enu_m[2] > 0)  # in flight
+                and not ref.motors_off
+            ):
                 d = np.asarray(self.disturbance.accel(now_s, m.pos_enu_m), dtype=float)
                 dist = d if d.shape == (3,) and np.isfinite(d).all() else np.zeros(3)
             self._dist = dist
-            self._update_yaw(dt_s)
+            if self.nav == NavState.OFFBOARD:
+                self._update_yaw(dt_s)
             m.step(ref, dist, dt_s, self._limits())
             if m.pos_enu_m[2] <= 0.0:  # ground contact
                 m.pos_enu_m = np.array([m.pos_enu_m[0], m.pos_enu_m[1], 0.0])
