@@ -41,6 +41,7 @@ from sitl_shim.server import REMOTE_TO_LOCAL_OFFSET, Shim, ShimOptions  # noqa: 
 from tests.shim_support import free_udp_base_port  # noqa: E402
 
 PAPER = ROOT / "configs" / "paper10.yaml"
+SIZES = (3, 4, 8, 10, 16, 24, 32, 48, 64, 80, 100, 120)  # vehicles (a kind stops below 0.7x)
 RESULTS = ROOT / "benchmarks" / "results" / "shim.json"
 
 
@@ -248,13 +249,19 @@ async def amain(quick: bool) -> dict[str, Any]:
             "load_avg_1min_at_start": os.getloadavg()[0],
         },
         "realtime_factor": {},
+        "load_avg_1min": {},  # after each point: "dynamics/vehicles" -> load
     }
+    load = out["load_avg_1min"]
     for dyn in ("ideal", "quadrotor", "px4_sih"):
         rtf: dict[str, float] = {}
-        for n in (3, 4, 8, 10, 16, 24, 32, 48, 64, 100):
+        for n in SIZES:
             f = await realtime_factor(n, sim_s, dyn)
             rtf[str(n)] = round(f, 3)
-            print(f"  {dyn:9s} {n:3d} vehicles: {f:6.2f}x real time", flush=True)
+            load[f"{dyn}/{n}"] = round(os.getloadavg()[0], 2)
+            print(
+                f"  {dyn:9s} {n:3d} vehicles: {f:6.2f}x real time (load {os.getloadavg()[0]:.1f})",
+                flush=True,
+            )
             if f < 0.7:
                 break
         out["realtime_factor"][dyn] = rtf
@@ -279,6 +286,7 @@ async def amain(quick: bool) -> dict[str, Any]:
             f"{m['sim_speed']:.2f}x real time",
             flush=True,
         )
+    out["machine"]["load_avg_1min_at_end"] = os.getloadavg()[0]
     return out
 
 
