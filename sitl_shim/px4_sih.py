@@ -132,6 +132,7 @@ class Px4SihModel(QuadrotorModel):
         self._c, self._s = math.cos(self.yaw_error_rad), math.sin(self.yaw_error_rad)
         self._alpha_dt = math.nan
         self._alpha = np.zeros(3)
+        self._alpha_l = (0.0, 0.0, 0.0)
 
     def true_accel_from_thrust(self, thrust_enu_m_s2: FloatArray) -> FloatArray:
         """What the commanded (estimated-frame) thrust acceleration does in the true frame:
@@ -161,22 +162,35 @@ class Px4SihModel(QuadrotorModel):
                 a_xy = 1.0 - math.exp(-dt_s / p.tau_xy_s)
                 a_z = 1.0 - math.exp(-dt_s / p.tau_z_s)
                 self._alpha, self._alpha_dt = np.array([a_xy, a_xy, a_z]), dt_s
-            # per axis on floats: the operations of the array form, bit for bit
-            al = self._alpha.tolist()
-            th = self.thrust_acc_enu_m_s2.tolist()
-            th = [th[i] + al[i] * (a_cmd[i] - th[i]) for i in range(3)]
-            self.thrust_acc_enu_m_s2 = np.array(th)
+                self._alpha_l = (a_xy, a_xy, a_z)
+            # per axis on floats, unrolled: the operations of the array form, bit for bit
+            l0, l1, l2 = self._alpha_l
+            h0, h1, h2 = self.thrust_acc_enu_m_s2.tolist()
+            h0 = h0 + l0 * (a_cmd[0] - h0)
+            h1 = h1 + l1 * (a_cmd[1] - h1)
+            h2 = h2 + l2 * (a_cmd[2] - h2)
+            self.thrust_acc_enu_m_s2 = np.array((h0, h1, h2))
             e0, e1 = self.tilt_error.value.tolist()
             c, s = self._c, self._s
-            tt = [
-                c * th[0] - s * th[1] - e0,
-                s * th[0] + c * th[1] - e1,
-                th[2] + self.hover_bias_m_s2,
-            ]
-            d = np.asarray(dist_enu_m_s2, dtype=float).tolist()
-            v0 = self.vel_enu_m_s.tolist()
-            self._integrate([tt[i] + d[i] - p.drag_per_s * v0[i] for i in range(3)], dt_s)
-            self.roll_rad, self.pitch_rad = attitude_from_thrust(tt, self.yaw_rad)  # type: ignore[arg-type]
+            g0 = c * h0 - s * h1 - e0
+            g1 = s * h0 + c * h1 - e1
+            g2 = h2 + self.hover_bias_m_s2
+            d0, d1, d2 = np.asarray(dist_enu_m_s2, dtype=float).tolist()
+            p0, p1, p2 = self.pos_enu_m.tolist()
+            u0, u1, u2 = self.vel_enu_m_s.tolist()
+            k = p.drag_per_s
+            f0, f1, f2 = g0 + d0 - k * u0, g1 + d1 - k * u1, g2 + d2 - k * u2
+            w0, w1, w2 = u0 + f0 * dt_s, u1 + f1 * dt_s, u2 + f2 * dt_s
+            self.pos_enu_m = np.array(
+                (
+                    p0 + 0.5 * (u0 + w0) * dt_s,
+                    p1 + 0.5 * (u1 + w1) * dt_s,
+                    p2 + 0.5 * (u2 + w2) * dt_s,
+                )
+            )
+            self.vel_enu_m_s = np.array((w0, w1, w2))
+            self.acc_enu_m_s2 = np.array((f0, f1, f2))
+            self.roll_rad, self.pitch_rad = attitude_from_thrust((g0, g1, g2), self.yaw_rad)  # type: ignore[arg-type]
             return
         v1 = self.vel_enu_m_s + a * dt_s
         self.pos_enu_m = self.pos_enu_m + 0.5 * (self.vel_enu_m_s + v1) * dt_s
