@@ -334,21 +334,22 @@ class QuadrotorModel:
             )
         kp, kv, ki = self._gains
         lim_i = self.params.vel_int_limit_m_s2
-        kind = [0, 0, 0]  # 0 position, 1 velocity, 2 acceleration (or nothing: hold velocity 0)
-        v_des = [0.0, 0.0, 0.0]
-        a_ff = [0.0, 0.0, 0.0]
-        for i in range(3):
-            pi, vi, ai = rp[i], rv[i], ra[i]
-            vff = vi if math.isfinite(vi) else 0.0
-            a_ff[i] = ai if math.isfinite(ai) else 0.0
-            if math.isfinite(pi):
-                v_des[i] = vff + kp[i] * (pi - p[i])
-            elif math.isfinite(vi):
-                kind[i], v_des[i] = 1, vff
-            elif math.isfinite(ai):
-                kind[i] = 2
-            else:
-                kind[i] = 1  # nothing commanded: hold zero velocity
+        isf = math.isfinite
+        kind: list[int] = []  # 0 position, 1 velocity (or nothing: hold 0), 2 acceleration
+        v_des: list[float] = []
+        a_ff: list[float] = []
+        for pi, vi, ai, pp, kpi in zip(rp, rv, ra, p, kp, strict=True):
+            vff = vi if isf(vi) else 0.0
+            a_ff.append(ai if isf(ai) else 0.0)
+            if isf(pi):
+                kind.append(0)
+                v_des.append(vff + kpi * (pi - pp))
+            elif isf(vi):
+                kind.append(1)
+                v_des.append(vff)
+            else:  # acceleration, or nothing commanded: hold zero velocity
+                kind.append(2 if isf(ai) else 1)
+                v_des.append(0.0)
         # speed limits (horizontal norm, vertical up/down)
         n = math.hypot(v_des[0], v_des[1])
         if n > xy_max > 0:
@@ -359,15 +360,16 @@ class QuadrotorModel:
         v_des[2] = min(max(v_des[2], -dn_max), up_max)
         vint = self.vel_int_m_s2.tolist()
         a = [0.0, 0.0, 0.0]
-        for i in range(3):
+        for i in (0, 1, 2):
             if kind[i] == 2:
                 vint[i] = 0.0
                 a[i] = a_ff[i]
                 continue
             err = v_des[i] - v[i]
             vi_new = vint[i] + ki[i] * err * dt_s
-            vint[i] = min(max(vi_new, -lim_i), lim_i)
-            a[i] = a_ff[i] + kv[i] * err + vint[i]
+            w = min(max(vi_new, -lim_i), lim_i)
+            vint[i] = w
+            a[i] = a_ff[i] + kv[i] * err + w
         self.vel_int_m_s2[:] = vint
         return _limit_accel_list(a, lim)
 
