@@ -5,7 +5,8 @@ step rate for 10 vehicles answered by a trivial in-process responder over UDP.
 
 (1) runs N vehicles (paper10's, then more on a grid) as fast as they go for a fixed stretch of
 sim time, with their UDP telemetry and bearing sensors, and reports the real-time factor
-(sim s per wall s); the capacity is the largest N with a factor >= 1. (2) puts paper10's 10
+(sim s per wall s; the fastest of --repeat runs, since other work on the shared machine only
+slows a run down); the capacity is the largest N with a factor >= 1. (2) puts paper10's 10
 vehicles in OFFBOARD under --lockstep; the responder gets each bearing frame straight from the
 shim (a hook in place of the MQTT publisher, so the broker is not measured) and answers it with
 a setpoint over real UDP; reported: frames (lockstep steps) per wall second and sim speed.
@@ -240,7 +241,7 @@ async def lockstep_rate_mosquitto(n: int, measure_s: float, binary: str) -> dict
         shutil.rmtree(d, ignore_errors=True)
 
 
-async def amain(quick: bool) -> dict[str, Any]:
+async def amain(quick: bool, repeat: int = 1) -> dict[str, Any]:
     sim_s = 1.0 if quick else 3.0
     out: dict[str, Any] = {
         "machine": {
@@ -248,15 +249,20 @@ async def amain(quick: bool) -> dict[str, Any]:
             "python": platform.python_version(),
             "load_avg_1min_at_start": os.getloadavg()[0],
         },
-        "realtime_factor": {},
+        "realtime_factor": {},  # vehicles -> the fastest of "repeat" runs
+        "repeat": repeat,
+        "realtime_factor_runs": {},
         "load_avg_1min": {},  # after each point: "dynamics/vehicles" -> load
     }
     load = out["load_avg_1min"]
     for dyn in ("ideal", "quadrotor", "px4_sih"):
         rtf: dict[str, float] = {}
         for n in SIZES:
-            f = await realtime_factor(n, sim_s, dyn)
+            # the fastest of `repeat` runs: other work on a shared machine only slows a run
+            runs = [await realtime_factor(n, sim_s, dyn) for _ in range(repeat)]
+            f = max(runs)
             rtf[str(n)] = round(f, 3)
+            out["realtime_factor_runs"].setdefault(dyn, {})[str(n)] = [round(x, 3) for x in runs]
             load[f"{dyn}/{n}"] = round(os.getloadavg()[0], 2)
             print(
                 f"  {dyn:9s} {n:3d} vehicles: {f:6.2f}x real time (load {os.getloadavg()[0]:.1f})",
@@ -322,6 +328,12 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="shorter runs")
     ap.add_argument(
+        "--repeat",
+        type=int,
+        default=3,
+        help="runs per point of the real-time grid; the fastest is reported (default 3)",
+    )
+    ap.add_argument(
         "--plot-only", action="store_true", help="redraw the scaling plot from the results file"
     )
     args = ap.parse_args()
@@ -332,7 +344,7 @@ def main() -> int:
     logging.basicConfig(level=logging.WARNING)
     logging.getLogger("sitl_shim").setLevel(logging.ERROR)  # "cannot keep up" is the point
     print("sitl-shim benchmark (shared machine: numbers move with its load)")
-    res = asyncio.run(amain(args.quick))
+    res = asyncio.run(amain(args.quick, max(1, args.repeat)))
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(json.dumps(res, indent=2) + "\n")
     plot_scaling(res)
