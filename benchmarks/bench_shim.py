@@ -241,7 +241,12 @@ async def lockstep_rate_mosquitto(n: int, measure_s: float, binary: str) -> dict
         shutil.rmtree(d, ignore_errors=True)
 
 
-async def amain(quick: bool, repeat: int = 1) -> dict[str, Any]:
+KINDS = ("ideal", "quadrotor", "px4_sih")
+
+
+async def amain(
+    quick: bool, repeat: int = 1, kinds: tuple[str, ...] = KINDS, lockstep: bool = True
+) -> dict[str, Any]:
     sim_s = 1.0 if quick else 3.0
     out: dict[str, Any] = {
         "machine": {
@@ -255,7 +260,7 @@ async def amain(quick: bool, repeat: int = 1) -> dict[str, Any]:
         "load_avg_1min": {},  # after each point: "dynamics/vehicles" -> load
     }
     load = out["load_avg_1min"]
-    for dyn in ("ideal", "quadrotor", "px4_sih"):
+    for dyn in kinds:
         rtf: dict[str, float] = {}
         for n in SIZES:
             # the fastest of `repeat` runs: other work on a shared machine only slows a run
@@ -274,6 +279,9 @@ async def amain(quick: bool, repeat: int = 1) -> dict[str, Any]:
         out.setdefault("vehicles_in_realtime", {})[dyn] = max(
             [int(k) for k, v in rtf.items() if v >= 1.0], default=0
         )
+    out["measured_at"] = {k: time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()) for k in kinds}
+    if not lockstep:
+        return out
     m = await lockstep_rate_hook(10, 2.0 if quick else 4.0)
     out["lockstep_10_hook"] = {k: round(v, 2) for k, v in m.items()}
     print(
@@ -334,6 +342,12 @@ def main() -> int:
         help="runs per point of the real-time grid; the fastest is reported (default 3)",
     )
     ap.add_argument(
+        "--dynamics",
+        default=",".join(KINDS),
+        help="comma-separated kinds to measure (default all); a subset replaces those kinds' "
+        "results in the results file and skips the lockstep part",
+    )
+    ap.add_argument(
         "--plot-only", action="store_true", help="redraw the scaling plot from the results file"
     )
     args = ap.parse_args()
@@ -344,13 +358,26 @@ def main() -> int:
     logging.basicConfig(level=logging.WARNING)
     logging.getLogger("sitl_shim").setLevel(logging.ERROR)  # "cannot keep up" is the point
     print("sitl-shim benchmark (shared machine: numbers move with its load)")
-    res = asyncio.run(amain(args.quick, max(1, args.repeat)))
+    kinds = tuple(args.dynamics.split(","))
+    if not set(kinds) <= set(KINDS):
+        ap.error(f"--dynamics: expected some of {','.join(KINDS)}, got {args.dynamics!r}")
+    partial = kinds != KINDS
+    res = asyncio.run(amain(args.quick, max(1, args.repeat), kinds, lockstep=not partial))
+    if partial and RESULTS.exists():  # re-measured kinds replace theirs in the last results
+        old = json.loads(RESULTS.read_text())
+        for key in ("realtime_factor", "realtime_factor_runs", "vehicles_in_realtime"):
+            old.setdefault(key, {}).update(res[key])
+        old.setdefault("load_avg_1min", {}).update(res["load_avg_1min"])
+        old.setdefault("measured_at", {}).update(res["measured_at"])
+        old.setdefault("machine_per_kind", {}).update({k: res["machine"] for k in kinds})
+        res = old
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(json.dumps(res, indent=2) + "\n")
     plot_scaling(res)
+    steps = res.get("lockstep_10_hook", {}).get("steps_per_s", 0.0)
     print(
         f"vehicles in real time: {res['vehicles_in_realtime']}; "
-        f"lockstep 10 vehicles: {res['lockstep_10_hook']['steps_per_s']:.0f} steps/s; "
+        f"lockstep 10 vehicles: {steps:.0f} steps/s; "
         f"written to {RESULTS.relative_to(ROOT)}"
     )
     return 0
