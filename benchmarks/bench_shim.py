@@ -74,13 +74,16 @@ def world_of(n: int, dynamics: str = "ideal") -> Scenario:
 # -- (1) real-time capacity -------------------------------------------------------------------
 
 
-async def realtime_factor(n: int, sim_s: float, dynamics: str) -> float:
+async def realtime_factor(n: int, sim_s: float, dynamics: str) -> tuple[float, float]:
+    """(sim s per wall s, sim s per CPU s of this process: what it would run at with a core
+    to itself, less the contention of a shared core)."""
     world = world_of(n, dynamics)
     opts = ShimOptions(mqtt=False, base_port=free_udp_base_port(n), speed=1e6, duration_s=sim_s)
     shim = Shim(world, opts)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     summary = await shim.run()
-    return summary.sim_t_s / (time.perf_counter() - t0)
+    cpu = time.process_time() - c0
+    return summary.sim_t_s / (time.perf_counter() - t0), summary.sim_t_s / cpu
 
 
 # -- (2) lockstep step rate -------------------------------------------------------------------
@@ -257,6 +260,7 @@ async def amain(
         "realtime_factor": {},  # vehicles -> the fastest of "repeat" runs
         "repeat": repeat,
         "realtime_factor_runs": {},
+        "sim_s_per_cpu_s": {},  # the best of the runs: sim s per CPU s of the shim process
         "load_avg_1min": {},  # after each point: "dynamics/vehicles" -> load
     }
     load = out["load_avg_1min"]
@@ -264,13 +268,17 @@ async def amain(
         rtf: dict[str, float] = {}
         for n in SIZES:
             # the fastest of `repeat` runs: other work on a shared machine only slows a run
-            runs = [await realtime_factor(n, sim_s, dyn) for _ in range(repeat)]
+            both = [await realtime_factor(n, sim_s, dyn) for _ in range(repeat)]
+            runs = [r for r, _ in both]
             f = max(runs)
             rtf[str(n)] = round(f, 3)
             out["realtime_factor_runs"].setdefault(dyn, {})[str(n)] = [round(x, 3) for x in runs]
+            out["sim_s_per_cpu_s"].setdefault(dyn, {})[str(n)] = round(max(c for _, c in both), 3)
             load[f"{dyn}/{n}"] = round(os.getloadavg()[0], 2)
+            cpu_f = out["sim_s_per_cpu_s"][dyn][str(n)]
             print(
-                f"  {dyn:9s} {n:3d} vehicles: {f:6.2f}x real time (load {os.getloadavg()[0]:.1f})",
+                f"  {dyn:9s} {n:3d} vehicles: {f:6.2f}x real time, {cpu_f:6.2f} sim s per CPU s "
+                f"(load {os.getloadavg()[0]:.1f})",
                 flush=True,
             )
             if f < 0.7:
@@ -365,7 +373,8 @@ def main() -> int:
     res = asyncio.run(amain(args.quick, max(1, args.repeat), kinds, lockstep=not partial))
     if partial and RESULTS.exists():  # re-measured kinds replace theirs in the last results
         old = json.loads(RESULTS.read_text())
-        for key in ("realtime_factor", "realtime_factor_runs", "vehicles_in_realtime"):
+        keys = ("realtime_factor", "realtime_factor_runs", "sim_s_per_cpu_s", "vehicles_in_realtime")
+        for key in keys:
             old.setdefault(key, {}).update(res[key])
         old.setdefault("load_avg_1min", {}).update(res["load_avg_1min"])
         old.setdefault("measured_at", {}).update(res["measured_at"])
