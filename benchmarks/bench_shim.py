@@ -373,8 +373,12 @@ def main() -> int:
     res = asyncio.run(amain(args.quick, max(1, args.repeat), kinds, lockstep=not partial))
     if partial and RESULTS.exists():  # re-measured kinds replace theirs in the last results
         old = json.loads(RESULTS.read_text())
-        keys = ("realtime_factor", "realtime_factor_runs", "sim_s_per_cpu_s", "vehicles_in_realtime")
-        for key in keys:
+        for key in (
+            "realtime_factor",
+            "realtime_factor_runs",
+            "sim_s_per_cpu_s",
+            "vehicles_in_realtime",
+        ):
             old.setdefault(key, {}).update(res[key])
         old.setdefault("load_avg_1min", {}).update(res["load_avg_1min"])
         old.setdefault("measured_at", {}).update(res["measured_at"])
