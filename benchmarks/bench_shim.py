@@ -5,7 +5,8 @@ step rate for 10 vehicles answered by a trivial in-process responder over UDP.
 
 (1) runs N vehicles (paper10's, then more on a grid) as fast as they go for a fixed stretch of
 sim time, with their UDP telemetry and bearing sensors, and reports the real-time factor
-(sim s per wall s); the capacity is the largest N with a factor >= 1. (2) puts paper10's 10
+(sim s per wall s; the fastest of --repeat runs, since other work on the shared machine only
+slows a run down); the capacity is the largest N with a factor >= 1. (2) puts paper10's 10
 vehicles in OFFBOARD under --lockstep; the responder gets each bearing frame straight from the
 shim (a hook in place of the MQTT publisher, so the broker is not measured) and answers it with
 a setpoint over real UDP; reported: frames (lockstep steps) per wall second and sim speed.
@@ -41,6 +42,7 @@ from sitl_shim.server import REMOTE_TO_LOCAL_OFFSET, Shim, ShimOptions  # noqa: 
 from tests.shim_support import free_udp_base_port  # noqa: E402
 
 PAPER = ROOT / "configs" / "paper10.yaml"
+SIZES = (3, 4, 8, 10, 16, 24, 32, 48, 64, 80, 100, 120)  # vehicles (a kind stops below 0.7x)
 RESULTS = ROOT / "benchmarks" / "results" / "shim.json"
 
 
@@ -72,13 +74,16 @@ def world_of(n: int, dynamics: str = "ideal") -> Scenario:
 # -- (1) real-time capacity -------------------------------------------------------------------
 
 
-async def realtime_factor(n: int, sim_s: float, dynamics: str) -> float:
+async def realtime_factor(n: int, sim_s: float, dynamics: str) -> tuple[float, float]:
+    """(sim s per wall s, sim s per CPU s of this process: what it would run at with a core
+    to itself, less the contention of a shared core)."""
     world = world_of(n, dynamics)
     opts = ShimOptions(mqtt=False, base_port=free_udp_base_port(n), speed=1e6, duration_s=sim_s)
     shim = Shim(world, opts)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     summary = await shim.run()
-    return summary.sim_t_s / (time.perf_counter() - t0)
+    cpu = time.process_time() - c0
+    return summary.sim_t_s / (time.perf_counter() - t0), summary.sim_t_s / cpu
 
 
 # -- (2) lockstep step rate -------------------------------------------------------------------
@@ -239,7 +244,12 @@ async def lockstep_rate_mosquitto(n: int, measure_s: float, binary: str) -> dict
         shutil.rmtree(d, ignore_errors=True)
 
 
-async def amain(quick: bool) -> dict[str, Any]:
+KINDS = ("ideal", "quadrotor", "px4_sih")
+
+
+async def amain(
+    quick: bool, repeat: int = 1, kinds: tuple[str, ...] = KINDS, lockstep: bool = True
+) -> dict[str, Any]:
     sim_s = 1.0 if quick else 3.0
     out: dict[str, Any] = {
         "machine": {
@@ -247,20 +257,39 @@ async def amain(quick: bool) -> dict[str, Any]:
             "python": platform.python_version(),
             "load_avg_1min_at_start": os.getloadavg()[0],
         },
-        "realtime_factor": {},
+        "realtime_factor": {},  # vehicles -> the fastest of "repeat" runs
+        "repeat": repeat,
+        "realtime_factor_runs": {},
+        "sim_s_per_cpu_s": {},  # the best of the runs: sim s per CPU s of the shim process
+        "load_avg_1min": {},  # after each point: "dynamics/vehicles" -> load
     }
-    for dyn in ("ideal", "quadrotor", "px4_sih"):
+    load = out["load_avg_1min"]
+    for dyn in kinds:
         rtf: dict[str, float] = {}
-        for n in (3, 4, 8, 10, 16, 24, 32, 48, 64, 100):
-            f = await realtime_factor(n, sim_s, dyn)
+        for n in SIZES:
+            # the fastest of `repeat` runs: other work on a shared machine only slows a run
+            both = [await realtime_factor(n, sim_s, dyn) for _ in range(repeat)]
+            runs = [r for r, _ in both]
+            f = max(runs)
             rtf[str(n)] = round(f, 3)
-            print(f"  {dyn:9s} {n:3d} vehicles: {f:6.2f}x real time", flush=True)
+            out["realtime_factor_runs"].setdefault(dyn, {})[str(n)] = [round(x, 3) for x in runs]
+            out["sim_s_per_cpu_s"].setdefault(dyn, {})[str(n)] = round(max(c for _, c in both), 3)
+            load[f"{dyn}/{n}"] = round(os.getloadavg()[0], 2)
+            cpu_f = out["sim_s_per_cpu_s"][dyn][str(n)]
+            print(
+                f"  {dyn:9s} {n:3d} vehicles: {f:6.2f}x real time, {cpu_f:6.2f} sim s per CPU s "
+                f"(load {os.getloadavg()[0]:.1f})",
+                flush=True,
+            )
             if f < 0.7:
                 break
         out["realtime_factor"][dyn] = rtf
         out.setdefault("vehicles_in_realtime", {})[dyn] = max(
             [int(k) for k, v in rtf.items() if v >= 1.0], default=0
         )
+    out["measured_at"] = {k: time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()) for k in kinds}
+    if not lockstep:
+        return out
     m = await lockstep_rate_hook(10, 2.0 if quick else 4.0)
     out["lockstep_10_hook"] = {k: round(v, 2) for k, v in m.items()}
     print(
@@ -279,6 +308,7 @@ async def amain(quick: bool) -> dict[str, Any]:
             f"{m['sim_speed']:.2f}x real time",
             flush=True,
         )
+    out["machine"]["load_avg_1min_at_end"] = os.getloadavg()[0]
     return out
 
 
@@ -314,6 +344,18 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="shorter runs")
     ap.add_argument(
+        "--repeat",
+        type=int,
+        default=3,
+        help="runs per point of the real-time grid; the fastest is reported (default 3)",
+    )
+    ap.add_argument(
+        "--dynamics",
+        default=",".join(KINDS),
+        help="comma-separated kinds to measure (default all); a subset replaces those kinds' "
+        "results in the results file and skips the lockstep part",
+    )
+    ap.add_argument(
         "--plot-only", action="store_true", help="redraw the scaling plot from the results file"
     )
     args = ap.parse_args()
@@ -324,13 +366,31 @@ def main() -> int:
     logging.basicConfig(level=logging.WARNING)
     logging.getLogger("sitl_shim").setLevel(logging.ERROR)  # "cannot keep up" is the point
     print("sitl-shim benchmark (shared machine: numbers move with its load)")
-    res = asyncio.run(amain(args.quick))
+    kinds = tuple(args.dynamics.split(","))
+    if not set(kinds) <= set(KINDS):
+        ap.error(f"--dynamics: expected some of {','.join(KINDS)}, got {args.dynamics!r}")
+    partial = kinds != KINDS
+    res = asyncio.run(amain(args.quick, max(1, args.repeat), kinds, lockstep=not partial))
+    if partial and RESULTS.exists():  # re-measured kinds replace theirs in the last results
+        old = json.loads(RESULTS.read_text())
+        for key in (
+            "realtime_factor",
+            "realtime_factor_runs",
+            "sim_s_per_cpu_s",
+            "vehicles_in_realtime",
+        ):
+            old.setdefault(key, {}).update(res[key])
+        old.setdefault("load_avg_1min", {}).update(res["load_avg_1min"])
+        old.setdefault("measured_at", {}).update(res["measured_at"])
+        old.setdefault("machine_per_kind", {}).update({k: res["machine"] for k in kinds})
+        res = old
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(json.dumps(res, indent=2) + "\n")
     plot_scaling(res)
+    steps = res.get("lockstep_10_hook", {}).get("steps_per_s", 0.0)
     print(
         f"vehicles in real time: {res['vehicles_in_realtime']}; "
-        f"lockstep 10 vehicles: {res['lockstep_10_hook']['steps_per_s']:.0f} steps/s; "
+        f"lockstep 10 vehicles: {steps:.0f} steps/s; "
         f"written to {RESULTS.relative_to(ROOT)}"
     )
     return 0

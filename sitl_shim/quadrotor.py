@@ -134,7 +134,7 @@ def attitude_from_thrust(acc_enu_m_s2: FloatArray, yaw_rad: float) -> tuple[floa
     return roll, pitch
 
 
-def _limit_accel_list(a: list[float], lim: Limits) -> FloatArray:
+def _limit_accel_list(a: list[float], lim: Limits) -> list[float]:
     """``limit_accel`` on three floats (the hot path)."""
     az = min(max(a[2], -lim.acc_down_max_m_s2), lim.acc_up_max_m_s2)
     h_max = max(G_M_S2 + az, 0.0) * lim.tan_tilt_max
@@ -143,7 +143,7 @@ def _limit_accel_list(a: list[float], lim: Limits) -> FloatArray:
     if h > h_max:
         k = h_max / h if h > 0 else 0.0
         ax, ay = ax * k, ay * k
-    return np.array([ax, ay, az])
+    return [ax, ay, az]
 
 
 def limit_accel(a_enu_m_s2: FloatArray, lim: Limits) -> FloatArray:
@@ -168,6 +168,8 @@ class IdealModel:
         self.roll_rad = 0.0
         self.pitch_rad = 0.0
         self.yaw_rad = yaw_rad
+        self._decay_key: tuple[tuple[float, float, float], float] | None = None
+        self._decay_val: list[float] = []
 
     def step(self, ref: Reference, dist_enu_m_s2: FloatArray, dt_s: float, lim: Limits) -> None:
         p0, v0 = self.pos_enu_m, self.vel_enu_m_s
@@ -181,41 +183,83 @@ class IdealModel:
         if not (math.isfinite(rp[0]) or math.isfinite(rp[1]) or math.isfinite(rp[2])):
             self._step_no_position(rv, ra, dist_enu_m_s2, dt_s)
             return
-        p1, v1, a1 = p0.copy(), v0.copy(), np.zeros(3)
+        self._step_position(ref, dist_enu_m_s2, dt_s, lim)
+
+    def _decay(self, k: tuple[float, float, float], dt_s: float) -> list[float]:
+        """``np.exp(-k·dt)`` per axis, cached (numpy's exp: its last bit can differ from
+        ``math.exp``, and the results stay those of the array version)."""
+        key = (k, dt_s)
+        if self._decay_key != key:
+            self._decay_key = key
+            self._decay_val = np.exp(-np.array(k) * dt_s).tolist()
+        return self._decay_val
+
+    def _step_position(
+        self, ref: Reference, dist_enu_m_s2: FloatArray, dt_s: float, lim: Limits
+    ) -> None:
+        """A reference with position axes (Hold, takeoff, landing, position setpoints), per
+        axis in scalar arithmetic, the same operations as the array form in
+        ``tests/test_quadrotor.py`` (``ideal_step_reference``), which checks them bit for bit."""
+        isf = math.isfinite
+        p0, v0 = self.pos_enu_m.tolist(), self.vel_enu_m_s.tolist()
+        rp, rv, ra = ref.pos_m.tolist(), ref.vel_m_s.tolist(), ref.acc_m_s2.tolist()
+        d = np.asarray(dist_enu_m_s2, dtype=float).tolist()
         xy_max, up_max, dn_max = _vel_limits(ref, lim)
-        pos_ax = np.isfinite(ref.pos_m)
-        vel_ax = ~pos_ax & np.isfinite(ref.vel_m_s)
-        acc_ax = ~pos_ax & ~vel_ax & np.isfinite(ref.acc_m_s2)
-        none_ax = ~(pos_ax | vel_ax | acc_ax)
-        # acceleration axes: exact double integrator with the disturbance
-        if acc_ax.any():
-            a = ref.acc_m_s2 + dist_enu_m_s2
-            pa, va = double_integrator_step(p0, v0, a, dt_s)
-            p1[acc_ax], v1[acc_ax], a1[acc_ax] = pa[acc_ax], va[acc_ax], a[acc_ax]
-        # velocity axes (and uncommanded axes: zero velocity): ṗ = v exactly
-        v_cmd = np.where(vel_ax, ref.vel_m_s, 0.0)
-        kin = vel_ax | none_ax
-        p1[kin] = p0[kin] + v_cmd[kin] * dt_s
-        v1[kin] = v_cmd[kin]
-        # position axes: exact first-order P loop, speed-limited
-        if pos_ax.any():
-            k = np.array([lim.xy_p_per_s, lim.xy_p_per_s, lim.z_p_per_s])
-            v_ff = np.where(np.isfinite(ref.vel_m_s), ref.vel_m_s, 0.0)
-            p_sp = np.where(pos_ax, ref.pos_m, p0)
-            v_des = np.where(pos_ax, v_ff + k * (p_sp - p0), 0.0)
-            v_lim = _clamp_vel(v_des, xy_max, up_max, dn_max)
-            if float(np.max(np.abs(v_lim - v_des))) <= 1e-9:
-                pstar = p_sp + np.divide(v_ff, k, out=np.zeros(3), where=k > 0)
-                decay = np.exp(-k * dt_s)
-                pp = np.where(k > 0, pstar + (p0 - pstar) * decay, p0 + v_ff * dt_s)
-                vp = v_ff + k * (p_sp - pp)
-            else:
-                pp = p0 + v_lim * dt_s
-                vp = v_lim
-            p1[pos_ax], v1[pos_ax] = pp[pos_ax], vp[pos_ax]
-        a1[~acc_ax] = (v1[~acc_ax] - v0[~acc_ax]) / dt_s if dt_s > 0 else 0.0
-        self.pos_enu_m, self.vel_enu_m_s, self.acc_enu_m_s2 = p1, v1, a1
-        self.roll_rad, self.pitch_rad = attitude_from_thrust(a1 - dist_enu_m_s2, self.yaw_rad)
+        k = (lim.xy_p_per_s, lim.xy_p_per_s, lim.z_p_per_s)
+        p1, v1, a1 = p0[:], v0[:], [0.0, 0.0, 0.0]
+        pos_ax = [False, False, False]
+        acc_ax = [False, False, False]
+        v_ff, p_sp, v_des = [0.0, 0.0, 0.0], p0[:], [0.0, 0.0, 0.0]
+        for i in (0, 1, 2):
+            rpi, rvi = rp[i], rv[i]
+            v_ff[i] = rvi if isf(rvi) else 0.0
+            if isf(rpi):  # position axis: below
+                pos_ax[i] = True
+                p_sp[i] = rpi
+                v_des[i] = v_ff[i] + k[i] * (rpi - p0[i])
+            elif isf(rvi):  # velocity axis: ṗ = v exactly
+                p1[i], v1[i] = p0[i] + rvi * dt_s, rvi
+            elif isf(ra[i]):  # acceleration axis: exact double integrator with Δ
+                acc_ax[i] = True
+                a = ra[i] + d[i]
+                p1[i] = p0[i] + v0[i] * dt_s + 0.5 * a * dt_s * dt_s
+                v1[i] = v0[i] + a * dt_s
+                a1[i] = a
+            else:  # uncommanded: zero velocity
+                p1[i], v1[i] = p0[i] + 0.0 * dt_s, 0.0
+        # position axes: exact first-order P loop, speed-limited (_clamp_vel)
+        lx, ly, lz = v_des
+        n = math.hypot(lx, ly)
+        if n > xy_max > 0:
+            f = xy_max / n
+            lx, ly = lx * f, ly * f
+        elif xy_max <= 0:
+            lx = ly = 0.0
+        lz = min(max(lz, -dn_max), up_max)
+        v_lim = (lx, ly, lz)
+        # NaN never compares true: the speed-limited branch, as np.max would give NaN
+        exact = (
+            abs(lx - v_des[0]) <= 1e-9 and abs(ly - v_des[1]) <= 1e-9 and abs(lz - v_des[2]) <= 1e-9
+        )
+        decay = self._decay(k, dt_s) if exact else None
+        for i in (0, 1, 2):
+            if pos_ax[i]:
+                if decay is None:
+                    p1[i], v1[i] = p0[i] + v_lim[i] * dt_s, v_lim[i]
+                else:
+                    if k[i] > 0:
+                        pstar = p_sp[i] + v_ff[i] / k[i]
+                        pp = pstar + (p0[i] - pstar) * decay[i]
+                    else:
+                        pp = p0[i] + v_ff[i] * dt_s
+                    p1[i], v1[i] = pp, v_ff[i] + k[i] * (p_sp[i] - pp)
+            if not acc_ax[i]:
+                a1[i] = (v1[i] - v0[i]) / dt_s if dt_s > 0 else 0.0
+        self.pos_enu_m = np.array(p1)
+        self.vel_enu_m_s = np.array(v1)
+        self.acc_enu_m_s2 = np.array(a1)
+        thrust = (a1[0] - d[0], a1[1] - d[1], a1[2] - d[2])
+        self.roll_rad, self.pitch_rad = attitude_from_thrust(thrust, self.yaw_rad)  # type: ignore[arg-type]
 
     def _step_no_position(
         self, rv: FloatArray, ra: FloatArray, dist: FloatArray, dt_s: float
@@ -266,35 +310,46 @@ class QuadrotorModel:
         self.roll_rad = 0.0
         self.pitch_rad = 0.0
         self.yaw_rad = yaw_rad
+        self._gains_of: Limits | None = None
+        self._gains: tuple[tuple[float, float, float], ...] = ()
 
     def reset_integrator(self) -> None:
         self.vel_int_m_s2[:] = 0.0
 
     def accel_setpoint(self, ref: Reference, dt_s: float, lim: Limits) -> FloatArray:
-        """PX4-like cascade: position P → velocity PI (+ feed-forward) → limited acceleration.
-        (Scalar arithmetic: this runs for every vehicle at every physics step.)"""
-        p, v = self.pos_enu_m, self.vel_enu_m_s
+        """PX4-like cascade: position P → velocity PI (+ feed-forward) → limited acceleration."""
+        return np.array(self._accel_setpoint(ref, dt_s, lim))
+
+    def _accel_setpoint(self, ref: Reference, dt_s: float, lim: Limits) -> list[float]:
+        """``accel_setpoint`` in scalar arithmetic (every vehicle, every physics step)."""
+        p, v = self.pos_enu_m.tolist(), self.vel_enu_m_s.tolist()
         xy_max, up_max, dn_max = _vel_limits(ref, lim)
-        rp, rv, ra = ref.pos_m, ref.vel_m_s, ref.acc_m_s2
-        kp = (lim.xy_p_per_s, lim.xy_p_per_s, lim.z_p_per_s)
-        kv = (lim.xy_vel_p_per_s, lim.xy_vel_p_per_s, lim.z_vel_p_per_s)
-        ki = (lim.xy_vel_i_per_s2, lim.xy_vel_i_per_s2, lim.z_vel_i_per_s2)
+        rp, rv, ra = ref.pos_m.tolist(), ref.vel_m_s.tolist(), ref.acc_m_s2.tolist()
+        if self._gains_of is not lim:  # Limits are frozen: their gains per axis, once
+            self._gains_of = lim
+            self._gains = (
+                (lim.xy_p_per_s, lim.xy_p_per_s, lim.z_p_per_s),
+                (lim.xy_vel_p_per_s, lim.xy_vel_p_per_s, lim.z_vel_p_per_s),
+                (lim.xy_vel_i_per_s2, lim.xy_vel_i_per_s2, lim.z_vel_i_per_s2),
+            )
+        kp, kv, ki = self._gains
         lim_i = self.params.vel_int_limit_m_s2
-        kind = [0, 0, 0]  # 0 position, 1 velocity, 2 acceleration (or nothing: hold velocity 0)
-        v_des = [0.0, 0.0, 0.0]
-        a_ff = [0.0, 0.0, 0.0]
-        for i in range(3):
-            pi, vi, ai = float(rp[i]), float(rv[i]), float(ra[i])
-            vff = vi if math.isfinite(vi) else 0.0
-            a_ff[i] = ai if math.isfinite(ai) else 0.0
-            if math.isfinite(pi):
-                v_des[i] = vff + kp[i] * (pi - float(p[i]))
-            elif math.isfinite(vi):
-                kind[i], v_des[i] = 1, vff
-            elif math.isfinite(ai):
-                kind[i] = 2
-            else:
-                kind[i] = 1  # nothing commanded: hold zero velocity
+        isf = math.isfinite
+        kind: list[int] = []  # 0 position, 1 velocity (or nothing: hold 0), 2 acceleration
+        v_des: list[float] = []
+        a_ff: list[float] = []
+        for pi, vi, ai, pp, kpi in zip(rp, rv, ra, p, kp, strict=True):
+            vff = vi if isf(vi) else 0.0
+            a_ff.append(ai if isf(ai) else 0.0)
+            if isf(pi):
+                kind.append(0)
+                v_des.append(vff + kpi * (pi - pp))
+            elif isf(vi):
+                kind.append(1)
+                v_des.append(vff)
+            else:  # acceleration, or nothing commanded: hold zero velocity
+                kind.append(2 if isf(ai) else 1)
+                v_des.append(0.0)
         # speed limits (horizontal norm, vertical up/down)
         n = math.hypot(v_des[0], v_des[1])
         if n > xy_max > 0:
@@ -303,17 +358,19 @@ class QuadrotorModel:
         elif xy_max <= 0:
             v_des[0] = v_des[1] = 0.0
         v_des[2] = min(max(v_des[2], -dn_max), up_max)
-        vint = self.vel_int_m_s2
+        vint = self.vel_int_m_s2.tolist()
         a = [0.0, 0.0, 0.0]
-        for i in range(3):
+        for i in (0, 1, 2):
             if kind[i] == 2:
                 vint[i] = 0.0
                 a[i] = a_ff[i]
                 continue
-            err = v_des[i] - float(v[i])
-            vi_new = float(vint[i]) + ki[i] * err * dt_s
-            vint[i] = min(max(vi_new, -lim_i), lim_i)
-            a[i] = a_ff[i] + kv[i] * err + float(vint[i])
+            err = v_des[i] - v[i]
+            vi_new = vint[i] + ki[i] * err * dt_s
+            w = min(max(vi_new, -lim_i), lim_i)
+            vint[i] = w
+            a[i] = a_ff[i] + kv[i] * err + w
+        self.vel_int_m_s2[:] = vint
         return _limit_accel_list(a, lim)
 
     def step(self, ref: Reference, dist_enu_m_s2: FloatArray, dt_s: float, lim: Limits) -> None:
@@ -323,23 +380,35 @@ class QuadrotorModel:
             self.thrust_acc_enu_m_s2 = self.cmd_acc_enu_m_s2.copy()
             a = self.cmd_acc_enu_m_s2 - qp.drag_per_s * self.vel_enu_m_s
         else:
-            a_cmd = self.accel_setpoint(ref, dt_s, lim)
-            self.cmd_acc_enu_m_s2 = a_cmd
+            a_cmd = self._accel_setpoint(ref, dt_s, lim)
+            self.cmd_acc_enu_m_s2 = np.array(a_cmd)
             alpha = 1.0 - math.exp(-dt_s / qp.tau_s)
-            self.thrust_acc_enu_m_s2 = self.thrust_acc_enu_m_s2 + alpha * (
-                a_cmd - self.thrust_acc_enu_m_s2
+            th = self.thrust_acc_enu_m_s2.tolist()
+            th = [th[i] + alpha * (a_cmd[i] - th[i]) for i in range(3)]
+            self.thrust_acc_enu_m_s2 = np.array(th)
+            bias = (0.0, 0.0, qp.hover_bias_m_s2)
+            d = np.asarray(dist_enu_m_s2, dtype=float).tolist()
+            v0 = self.vel_enu_m_s.tolist()
+            acc = [th[i] + bias[i] + d[i] - qp.drag_per_s * v0[i] for i in range(3)]
+            self._integrate(acc, dt_s)
+            self.roll_rad, self.pitch_rad = attitude_from_thrust(
+                self.thrust_acc_enu_m_s2, self.yaw_rad
             )
-            a = (
-                self.thrust_acc_enu_m_s2
-                + np.array([0.0, 0.0, qp.hover_bias_m_s2])
-                + dist_enu_m_s2
-                - qp.drag_per_s * self.vel_enu_m_s
-            )
+            return
         v1 = self.vel_enu_m_s + a * dt_s
         self.pos_enu_m = self.pos_enu_m + 0.5 * (self.vel_enu_m_s + v1) * dt_s
         self.vel_enu_m_s = v1
         self.acc_enu_m_s2 = a
         self.roll_rad, self.pitch_rad = attitude_from_thrust(self.thrust_acc_enu_m_s2, self.yaw_rad)
+
+    def _integrate(self, acc: list[float], dt_s: float) -> None:
+        """Trapezoidal position, Euler velocity, per axis on floats (the array form's
+        operations: ``v1 = v + a·dt``, ``p + 0.5·(v + v1)·dt``)."""
+        p, v = self.pos_enu_m.tolist(), self.vel_enu_m_s.tolist()
+        v1 = [v[i] + acc[i] * dt_s for i in range(3)]
+        self.pos_enu_m = np.array([p[i] + 0.5 * (v[i] + v1[i]) * dt_s for i in range(3)])
+        self.vel_enu_m_s = np.array(v1)
+        self.acc_enu_m_s2 = np.array(acc)
 
 
 class QuadrotorStack:

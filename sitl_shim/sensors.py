@@ -127,10 +127,13 @@ class BearingSensors:
         frames, true attitudes: body FRD → NED matrices); frames are also queued for ``due``.
         A vehicle whose position (or attitude) is missing or non-finite gives no frame."""
         frames: list[BearingFrame] = []
+        # which positions are usable, once per vehicle (not once per vehicle and neighbour)
+        finite = {k: _all_finite(p) for k, p in pos_enu_m.items()}
         for i, js in self.neighbours.items():
             p_i = pos_enu_m.get(i)
-            if p_i is None or not np.all(np.isfinite(p_i)):
+            if p_i is None or not finite[i]:
                 continue
+            p_i = np.asarray(p_i, dtype=float)
             rot: FloatArray | None = None
             if self.body:
                 att = None if attitude_ned_frd is None else attitude_ned_frd.get(i)
@@ -143,10 +146,10 @@ class BearingSensors:
             vecs: list[FloatArray] = []
             for j in js:
                 p_j = pos_enu_m.get(j)
-                if p_j is None or not np.all(np.isfinite(p_j)):
+                if p_j is None or not finite[j]:
                     continue
-                d = np.asarray(p_j, dtype=float) - np.asarray(p_i, dtype=float)
-                r = float(np.linalg.norm(d))
+                d = np.asarray(p_j, dtype=float) - p_i
+                r = math.sqrt(float(d.dot(d)))  # = np.linalg.norm(d), without its dispatch
                 if r < 1e-9:
                     continue
                 if self.spec.max_range_m is not None and r > self.spec.max_range_m:
@@ -196,8 +199,52 @@ class BearingSensors:
 # payload
 
 
+def _all_finite(p: Any) -> bool:
+    try:
+        return all(math.isfinite(x) for x in np.asarray(p, dtype=float).reshape(-1).tolist())
+    except (TypeError, ValueError):
+        return False
+
+
 def encode_frame(frame: BearingFrame) -> bytes:
-    """The versioned JSON payload of a frame (docs/interfaces.md)."""
+    """The versioned JSON payload of a frame (docs/interfaces.md): the bytes of
+    ``encode_frame_json``, written directly (every vehicle, every frame); non-finite
+    components or unusual ids and frame names go through ``json``."""
+    f = frame
+    try:
+        items = [(j, round(g[0], 9), round(g[1], 9), round(g[2], 9)) for j, g in f.bearings.items()]
+        plain = (
+            type(f.id) is int
+            and type(f.seq) is int
+            and type(f.t_ms) is int
+            and f.frame in ("ENU", "body")
+            and all(type(j) is int and _finite3(x, y, z) for j, x, y, z in items)
+        )
+    except (TypeError, IndexError):
+        plain = False
+    if not plain:
+        return encode_frame_json(frame)
+    # json writes ints as str(), floats as float.__repr__, keys as strings
+    body = ",".join(f'"{j}":[{x!r},{y!r},{z!r}]' for j, x, y, z in items)
+    return (
+        f'{{"v":{PAYLOAD_VERSION},"id":{f.id},"seq":{f.seq},"t_s":{f.t_ms / 1000.0!r},'
+        f'"frame":"{f.frame}","bearings":{{{body}}}}}'
+    ).encode()
+
+
+def _finite3(x: Any, y: Any, z: Any) -> bool:
+    return (
+        type(x) is float
+        and type(y) is float
+        and type(z) is float
+        and math.isfinite(x)
+        and math.isfinite(y)
+        and math.isfinite(z)
+    )
+
+
+def encode_frame_json(frame: BearingFrame) -> bytes:
+    """``encode_frame`` through ``json`` (the reference form)."""
     doc = {
         "v": PAYLOAD_VERSION,
         "id": frame.id,

@@ -74,6 +74,7 @@ from sitl_shim.quadrotor import (
 )
 
 FloatArray = NDArray[np.float64]
+_Vec3 = tuple[float, float, float]
 
 COMPID = 1
 FORCE_MAGIC = 21196
@@ -124,6 +125,7 @@ DEFAULT_RATES_HZ: dict[int, float] = {
 # PX4 SITL's default home (Zurich), for GLOBAL_POSITION_INT / HOME_POSITION
 HOME_LAT_DEG, HOME_LON_DEG, HOME_ALT_M = 47.397742, 8.545594, 488.0
 _M_PER_DEG_LAT = 111_320.0
+_M_PER_DEG_LON = _M_PER_DEG_LAT * math.cos(math.radians(HOME_LAT_DEG))
 
 
 # manual modes: without RC (the shim has none) PX4 descends and lands in them
@@ -138,8 +140,13 @@ def ned_to_enu(v: FloatArray) -> FloatArray:
     return np.array([v[1], v[0], -v[2]], dtype=float)
 
 
+_NAN3 = (math.nan, math.nan, math.nan)
+_ZERO3 = np.zeros(3)  # shared: no disturbance (read-only)
+_ZERO3.flags.writeable = False
+
+
 def _nan3() -> FloatArray:
-    return np.full(3, math.nan)
+    return np.array(_NAN3)
 
 
 @dataclass(frozen=True)
@@ -256,6 +263,9 @@ class Vehicle:
         self.setpoint: Setpoint | None = None
         self._sp_times: deque[float] = deque(maxlen=2)
         self.t_s = 0.0
+        self._nav_key: tuple[CommanderState, bool, bool, int] | None = None
+        self._ref_key: Setpoint | tuple[float, ...] | None = None  # _reference's cache
+        self._ref_val: Reference | None = None
         self.nav = nav_state(self.cmdr, self._facts(0.0))
         self._hold_enu_m = start.copy()
         self._land_xy_m = start[:2].copy()
@@ -270,6 +280,7 @@ class Vehicle:
         self._yaw_target: float | None = None
         self._intervals_s: dict[int, float] = {k: 1.0 / v for k, v in DEFAULT_RATES_HZ.items()}
         self._next_due_s: dict[int, float] = {k: 0.0 for k in DEFAULT_RATES_HZ}
+        self._next_any_s = 0.0  # the earliest next_due of an enabled stream (_reschedule)
         self._prev_att = (0.0, 0.0, yaw_rad)
         self._rates = (0.0, 0.0, 0.0)
 
@@ -302,7 +313,14 @@ class Vehicle:
         return result
 
     def _update_nav(self, now_s: float) -> None:
-        facts = self._facts(now_s)
+        lost = self.offboard_lost(now_s)
+        key = (self.cmdr, self.landed, lost, int(self.params.get("COM_OBL_RC_ACT")))
+        if key == self._nav_key:  # the same inputs left everything as it was last time
+            return
+        facts = Facts(
+            landed=key[1], offboard_stream=not lost, offboard_lost=lost, obl_action=key[3]
+        )
+        nav_before = self.nav
         if failsafe_wants_disarm(self.cmdr, facts):
             self.cmdr, _, _ = transition(self.cmdr, Event(Ev.FORCE_DISARM), facts)
             self._count("failsafe_disarm")
@@ -320,6 +338,8 @@ class Vehicle:
             if self.cmdr.armed and nav != self.cmdr.intended:
                 self._count("failsafe")
         self.nav = nav
+        # a pure function of these inputs: with them unchanged, the next call does nothing too
+        self._nav_key = key if (self.cmdr is key[0] and nav == nav_before) else None
 
     def _enter(self, nav: NavState) -> None:
         p = self.estimated_state()[0]  # PX4 captures its estimate
@@ -489,6 +509,7 @@ class Vehicle:
         self._limits_cache = None
         self._intervals_s = {k: 1.0 / v for k, v in DEFAULT_RATES_HZ.items()}
         self._next_due_s = {k: now_s for k in DEFAULT_RATES_HZ}
+        self._reschedule()
         self._yaw_target = None
         self._update_nav(now_s)
 
@@ -506,6 +527,7 @@ class Vehicle:
         else:
             self._intervals_s[msg_id] = max(interval_us * 1e-6, 1e-3)
         self._next_due_s[msg_id] = now_s
+        self._reschedule()
         return Result.ACCEPTED
 
     def _cmd_get_interval(self, msg: Any, p: list[float]) -> list[MAVLink_message]:
@@ -636,14 +658,17 @@ class Vehicle:
     def _reference(self) -> Reference | None:
         """What the flight controller tracks in the current mode (on its estimate, see
         ``_on_estimate``); None = stay on the ground."""
-        p = self.estimated_state()[0]
         nav = self.nav
         motors_on = self.cmdr.armed and nav != NavState.TERMINATION
         if not motors_on:
             return None if self.landed else Reference(motors_off=True)
         if nav == NavState.OFFBOARD and self.setpoint is not None:
             sp = self.setpoint  # its position is in the local frame (origin: home)
-            return Reference(sp.pos_enu_m + self.home_enu_m, sp.vel_enu_m_s, sp.acc_enu_m_s2)
+            if self._ref_key is not sp:  # one Reference per setpoint (nothing mutates either)
+                ref = Reference(sp.pos_enu_m + self.home_enu_m, sp.vel_enu_m_s, sp.acc_enu_m_s2)
+                self._ref_key, self._ref_val = sp, ref
+            assert self._ref_val is not None
+            return self._ref_val
         if self.landed and nav != NavState.AUTO_TAKEOFF:
             return None  # Hold/Land/RTL on the ground: idle
         if nav == NavState.AUTO_TAKEOFF:
@@ -661,12 +686,14 @@ class Vehicle:
             # a manual mode without RC (the offboard-loss failsafe's Position mode) descends
             xy = self._land_xy_m if nav != NavState.AUTO_RTL else self.home_enu_m[:2]
             v_dn = self.params.get("MPC_LAND_SPEED")
+            p = self.estimated_state()[0]
             if nav == NavState.AUTO_LAND and p[2] - self.home_enu_m[2] < LAND_CRAWL_ALT_M:
                 v_dn = min(v_dn, LAND_CRAWL_M_S)
             return Reference(
                 np.array([xy[0], xy[1], math.nan]), np.array([math.nan, math.nan, -v_dn])
             )
         if nav == NavState.AUTO_RTL:
+            p = self.estimated_state()[0]
             d = self.home_enu_m[:2] - p[:2]
             dist = float(np.hypot(*d))
             if dist <= RTL_ACCEPT_M:
@@ -679,7 +706,12 @@ class Vehicle:
                 np.array([v_xy[0], v_xy[1], math.nan]),
             )
         # AUTO_LOITER and anything else: hold the captured position
-        return Reference(self._hold_enu_m.copy())
+        hold = tuple(self._hold_enu_m.tolist())
+        key = self._ref_key
+        if not (isinstance(key, tuple) and key == hold):  # (changes in place at takeoff's end)
+            self._ref_key, self._ref_val = hold, Reference(self._hold_enu_m.copy())
+        assert self._ref_val is not None
+        return self._ref_val
 
     def _update_yaw(self, dt_s: float) -> None:
         sp = self.setpoint
@@ -724,13 +756,17 @@ class Vehicle:
             m.roll_rad = m.pitch_rad = 0.0
             self._dist = np.zeros(3)
         else:
-            in_flight = not self.landed or m.pos_enu_m[2] > 0
-            dist = np.zeros(3)
-            if self.disturbance is not None and in_flight and not ref.motors_off:
+            dist = _ZERO3
+            if (
+                self.disturbance is not None
+                and (not self.landed or m.pos_enu_m[2] > 0)  # in flight
+                and not ref.motors_off
+            ):
                 d = np.asarray(self.disturbance.accel(now_s, m.pos_enu_m), dtype=float)
                 dist = d if d.shape == (3,) and np.isfinite(d).all() else np.zeros(3)
             self._dist = dist
-            self._update_yaw(dt_s)
+            if self.nav == NavState.OFFBOARD:
+                self._update_yaw(dt_s)
             m.step(ref, dist, dt_s, self._limits())
             if m.pos_enu_m[2] <= 0.0:  # ground contact
                 m.pos_enu_m = np.array([m.pos_enu_m[0], m.pos_enu_m[1], 0.0])
@@ -755,9 +791,12 @@ class Vehicle:
             self._event(Ev.AUTO_DISARM, now_s)
             self._count("auto_disarm")
         att = (m.roll_rad, m.pitch_rad, m.yaw_rad)
-        self._rates = tuple(  # type: ignore[assignment]
-            ((a - b + math.pi) % (2 * math.pi) - math.pi) / dt_s
-            for a, b in zip(att, self._prev_att, strict=True)
+        r0, p0, y0 = self._prev_att
+        pi, tau = math.pi, 2 * math.pi
+        self._rates = (
+            ((att[0] - r0 + pi) % tau - pi) / dt_s,
+            ((att[1] - p0 + pi) % tau - pi) / dt_s,
+            ((att[2] - y0 + pi) % tau - pi) / dt_s,
         )
         self._prev_att = att
 
@@ -821,19 +860,38 @@ class Vehicle:
 
     def telemetry_due(self, now_s: float) -> list[MAVLink_message]:
         """Messages whose stream interval elapsed at ``now_s`` (at most one per stream)."""
+        if now_s < self._next_any_s:  # the common case: called every 1 ms tick
+            return []
         out: list[MAVLink_message] = []
+        due = self._next_due_s
+        first = math.inf  # the next due time of an enabled stream (what _reschedule computes)
         try:
             for mid, iv in self._intervals_s.items():
-                if math.isinf(iv) or now_s < self._next_due_s[mid]:
+                if math.isinf(iv):
                     continue
-                nxt = self._next_due_s[mid] + iv
-                self._next_due_s[mid] = nxt if nxt > now_s else now_s + iv
-                msg = self.build(mid, now_s)
-                if msg is not None:
-                    out.append(msg)
+                t = due[mid]
+                if now_s >= t:
+                    nxt = t + iv
+                    t = due[mid] = nxt if nxt > now_s else now_s + iv
+                    msg = self.build(mid, now_s)
+                    if msg is not None:
+                        out.append(msg)
+                if t < first:
+                    first = t
         except Exception:
             self._count("telemetry_error")
+            self._reschedule()
+            return out
+        self._next_any_s = first
         return out
+
+    def _reschedule(self) -> None:
+        """``_next_any_s``: when ``telemetry_due`` next has anything to send."""
+        due = self._next_due_s
+        self._next_any_s = min(
+            (due[mid] for mid, iv in self._intervals_s.items() if not math.isinf(iv)),
+            default=math.inf,
+        )
 
     def _base_mode(self) -> int:
         """PX4's base_mode: CUSTOM_MODE_ENABLED plus the flags of its control mode (measured:
@@ -884,9 +942,6 @@ class Vehicle:
         boot_s = now_s - self.boot_s
         tbm = round(boot_s * 1000) & 0xFFFFFFFF
         tus = round(boot_s * 1e6)
-        p_est, v_est = self.estimated_state()
-        p_ned = enu_to_ned(p_est - self.home_enu_m)  # local frame: origin at home
-        v_ned = enu_to_ned(v_est)
         rr, pr, yr = self._rates
         if msg_id == mavlink2.MAVLINK_MSG_ID_HEARTBEAT:
             return mavlink2.MAVLink_heartbeat_message(
@@ -908,7 +963,8 @@ class Vehicle:
             )
         if msg_id == mavlink2.MAVLINK_MSG_ID_HIGHRES_IMU:
             # specific force in body FRD (yaw-rotated only; small-angle approximation)
-            f_ned = enu_to_ned(m.acc_enu_m_s2) - np.array([0.0, 0.0, G_M_S2])
+            acc = m.acc_enu_m_s2.tolist()
+            f_ned = (acc[1], acc[0], -acc[2] - G_M_S2)
             c, s = math.cos(m.yaw_rad), math.sin(m.yaw_rad)
             fx, fy = c * f_ned[0] + s * f_ned[1], -s * f_ned[0] + c * f_ned[1]
             return mavlink2.MAVLink_highres_imu_message(
@@ -924,14 +980,16 @@ class Vehicle:
                 0.4,
                 1013.25,
                 0.0,
-                HOME_ALT_M + m.pos_enu_m[2],
+                HOME_ALT_M + float(m.pos_enu_m[2]),
                 25.0,
                 0x1FFF,
                 0,
             )
         if msg_id == mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
+            _, p_ned, v_ned = self._estimate_ned()
             return mavlink2.MAVLink_local_position_ned_message(tbm, *p_ned, *v_ned)
         if msg_id == mavlink2.MAVLINK_MSG_ID_ODOMETRY:
+            _, p_ned, v_ned = self._estimate_ned()
             nan21 = [math.nan] * 21
             # PX4: pose in LOCAL_FRD… reported as MAV_FRAME_LOCAL_NED, velocity in BODY_FRD
             c, s = math.cos(m.yaw_rad), math.sin(m.yaw_rad)
@@ -969,13 +1027,14 @@ class Vehicle:
         if msg_id == mavlink2.MAVLINK_MSG_ID_TIMESYNC:
             return mavlink2.MAVLink_timesync_message(0, round((now_s - self.boot_s) * 1e9))
         if msg_id == mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
+            p_est, _, v_ned = self._estimate_ned()
             lat, lon = self._latlon(p_est)
             return mavlink2.MAVLink_global_position_int_message(
                 tbm,
                 lat,
                 lon,
                 round((HOME_ALT_M + p_est[2]) * 1000),
-                round((p_est[2] - self.home_enu_m[2]) * 1000),
+                round((p_est[2] - float(self.home_enu_m[2])) * 1000),
                 *(round(x * 100) for x in v_ned),
                 round(math.degrees(m.yaw_rad) % 360 * 100),
             )
@@ -1016,6 +1075,13 @@ class Vehicle:
                 [0] * 18,
             )
         return None
+
+    def _estimate_ned(self) -> tuple[list[float], _Vec3, _Vec3]:
+        """(position [ENU, scenario frame], position [NED, local frame: origin at home],
+        velocity [NED]) as the autopilot estimates them (floats: telemetry's hot path)."""
+        p_arr, v_arr = self.estimated_state()
+        p, v, h = p_arr.tolist(), v_arr.tolist(), self.home_enu_m.tolist()
+        return p, (p[1] - h[1], p[0] - h[0], -(p[2] - h[2])), (v[1], v[0], -v[2])
 
     def estimated_state(self) -> tuple[FloatArray, FloatArray]:
         """(position, velocity) as the autopilot estimates them [ENU, scenario frame]: the
@@ -1088,7 +1154,7 @@ class Vehicle:
         return mavlink2.MAV_LANDED_STATE_IN_AIR
 
     @staticmethod
-    def _latlon(p_enu: FloatArray) -> tuple[int, int]:
-        lat = HOME_LAT_DEG + p_enu[1] / _M_PER_DEG_LAT
-        lon = HOME_LON_DEG + p_enu[0] / (_M_PER_DEG_LAT * math.cos(math.radians(HOME_LAT_DEG)))
+    def _latlon(p_enu: Any) -> tuple[int, int]:
+        lat = HOME_LAT_DEG + float(p_enu[1]) / _M_PER_DEG_LAT
+        lon = HOME_LON_DEG + float(p_enu[0]) / _M_PER_DEG_LON
         return round(lat * 1e7), round(lon * 1e7)
