@@ -176,6 +176,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="write the status JSON here about once a second, for a healthcheck "
         "(python -m companion.health PATH; default: env FORMATION_STATUS_FILE)",
     )
+    p.add_argument(
+        "--keep-streams",
+        action="store_true",
+        help="leave the autopilot's telemetry rates alone (default: once its heartbeat is seen, "
+        "ask it with MAV_CMD_SET_MESSAGE_INTERVAL to stop the streams the companion does not "
+        "read, as PX4 honours on the link that asks: companion.streams)",
+    )
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     return p
 
@@ -210,6 +217,7 @@ def parse_companion(argv: Sequence[str] | None = None) -> CompanionLaunch:
         clock=args.clock,
         autopilot_sysid=args.autopilot_sysid,
         join_armed=args.armed_at_start == "join",
+        request_streams=not args.keep_streams,
     )
     url = args.mavlink or f"udpin://127.0.0.1:{14540 + args.agent_id - 1}"
     try:

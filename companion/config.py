@@ -137,6 +137,9 @@ class CompanionConfig:
     form_up_settle_s: float = 1.0
     position_timeout_s: float = 0.5
     attitude_max_age_s: float = 0.1  # body frames: see companion.attitude
+    # ask the autopilot for only the telemetry we read (companion.streams); False: leave its
+    # stream rates alone (another reader on the same link)
+    request_streams: bool = True
 
     @property
     def sysid(self) -> int:
@@ -170,6 +173,7 @@ def companion_config(
     clock: str = "utc",
     autopilot_sysid: int | None = None,
     join_armed: bool = True,
+    request_streams: bool = True,
 ) -> CompanionConfig:
     """The config of agent ``agent_id``: CLI options plus the scenario's ``companion:`` timings
     (``--set companion.bearing_timeout_s=1.0``)."""
@@ -204,4 +208,5 @@ def companion_config(
         form_up_settle_s=t.form_up_settle_s,
         position_timeout_s=t.position_timeout_s,
         attitude_max_age_s=t.attitude_max_age_s,
+        request_streams=request_streams,
     )

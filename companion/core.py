@@ -47,6 +47,7 @@ from companion.errors import PayloadError
 from companion.follower import BearingFollower, FollowerStep
 from companion.mavlink_codec import (
     MAV_AUTOPILOT_PX4,
+    MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
     MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN,
     MavlinkCodec,
     MavlinkSigning,
@@ -89,6 +90,7 @@ from companion.session import (
     Shutdown,
 )
 from companion.session import Action as SessionAction
+from companion.streams import StreamPlan, StreamRequest, stream_rates
 from companion.timesync import TimesyncEstimator
 from formation.rotations import dcm_from_euler_deg
 from formation.scenario import Scenario
@@ -98,6 +100,13 @@ log = logging.getLogger("companion")
 
 ZERO3 = np.zeros(3)
 REBOOT_JUMP_MS = 1000  # time_boot_ms this far backwards: the autopilot restarted
+
+
+def _is_body(payload: bytes | str) -> bool:
+    if ("body" not in payload) if isinstance(payload, str) else (b"body" not in payload):
+        return False
+    pk = peek_frame(payload)
+    return pk is not None and pk[0] == "body"
 
 
 class Publication(NamedTuple):
@@ -179,6 +188,16 @@ class CompanionCore:
             "lag_min_s": math.inf,
         }
         self.session = OffboardSession(cfg.session)
+        # the telemetry we read, asked for once the autopilot is seen (companion.streams)
+        self.streams: StreamPlan | None = (
+            StreamPlan(
+                stream_rates(sc.sensors.frame == "body"),
+                cfg.session.retry_s,
+                cfg.session.max_attempts,
+            )
+            if cfg.request_streams
+            else None
+        )
         self.timesync = TimesyncEstimator()
         self.controller_kind = cfg.controller or sc.controller.kind
         self.follower: BearingFollower | None = None
@@ -252,6 +271,16 @@ class CompanionCore:
             "local_offset_enu": None
             if self.offset_enu is None
             else [float(x) for x in self.offset_enu],
+            "streams": None if self.streams is None else self._streams_meta(self.streams),
+        }
+
+    @staticmethod
+    def _streams_meta(p: StreamPlan) -> dict[str, Any]:
+        """Rates asked for (Hz, None = the autopilot's default) and the acks' MAV_RESULTs."""
+        return {
+            "asked_hz": {str(k): v for k, v in p.rates.items()},
+            "acked": {str(k): v for k, v in p.acked.items()},
+            "given_up": list(p.given_up),
         }
 
     def refresh_meta(self) -> None:
@@ -362,6 +391,19 @@ class CompanionCore:
                 out.exit = a
         return out
 
+    def _ask_stream(self, req: StreamRequest | None, out: Outbox) -> None:
+        if req is None:
+            return
+        if req.attempt == 1:
+            log.debug("asking for message %d every %g us", req.msg_id, req.interval_us)
+        elif req.attempt == self.cfg.session.max_attempts:
+            log.warning(
+                "no COMMAND_ACK to SET_MESSAGE_INTERVAL(%d): last attempt (#%d)",
+                req.msg_id,
+                req.attempt,
+            )
+        out.mavlink.append(self.codec.set_message_interval(req.msg_id, req.interval_us))
+
     # -- inputs ----------------------------------------------------------------------------
     def on_mavlink(self, data: bytes, now_s: float) -> Outbox:
         """Bytes from the link. Only our autopilot's messages get here (the codec drops and
@@ -378,10 +420,15 @@ class CompanionCore:
                 hb = Heartbeat(int(m.custom_mode), int(m.base_mode), int(m.system_status))
                 out.merge(self._apply(self.session.handle(hb, now_s), now_s))
                 out.merge(self._status(now_s))
+                if self.streams is not None and not self.streams.started:
+                    self.streams.restart()
+                    self._ask_stream(self.streams.due(now_s), out)
             elif kind == "COMMAND_ACK":
                 out.merge(
                     self._apply(self.session.handle(CommandAck(m.command, m.result), now_s), now_s)
                 )
+                if self.streams is not None:
+                    self._ask_stream(self.streams.on_ack(m.command, m.result, now_s), out)
             elif kind == "EXTENDED_SYS_STATE":
                 self.session.handle(LandedState(int(m.landed_state)), now_s)
             elif kind == "TIMESYNC":
@@ -466,6 +513,8 @@ class CompanionCore:
         self.autopilot_reboots += 1
         self.timesync = TimesyncEstimator()  # its offset was to the old boot's clock
         self.attitude.clear()
+        if self.streams is not None and self.streams.started:  # it forgot the rates asked
+            self.streams.restart()
         detail = (
             f"autopilot rebooted (time_boot_ms {last} → {time_boot_ms}, "
             f"reboot #{self.autopilot_reboots})"
@@ -478,12 +527,21 @@ class CompanionCore:
         """A bearing frame payload: validate, observe, and in event drive answer it (a body
         frame the next attitude sample should cover first waits for it: ``_flush_frames``)."""
         self.codec.advance(now_s)
+        if self._attitude_off() and _is_body(payload):
+            assert self.streams is not None
+            log.warning("a body-frame bearing frame: asking the autopilot for its attitude")
+            self.streams.ask(MAVLINK_MSG_ID_ATTITUDE_QUATERNION, None)
         if self._pending or self._must_wait(payload):
             if not self._pending:
                 self.attitude.stats["waited"] += 1
             self._pending.append((payload, now_s))
             return Outbox()
         return self._frame(payload, now_s)
+
+    def _attitude_off(self) -> bool:
+        """We asked the autopilot not to send ATTITUDE_QUATERNION (ENU bearings expected)."""
+        p = self.streams
+        return p is not None and p.rates.get(MAVLINK_MSG_ID_ATTITUDE_QUATERNION, None) == 0.0
 
     def _must_wait(self, payload: bytes | str) -> bool:
         if len(self.attitude) == 0 or (
@@ -716,6 +774,8 @@ class CompanionCore:
         ):
             self._next_origin_req_s = now_s + self.cfg.session.retry_s
             out.mavlink.append(c.request_message(MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN))
+        if self.streams is not None and self.streams.started:
+            self._ask_stream(self.streams.due(now_s), out)
         if now_s >= self._next_ts_s and self.session.vehicle.last_hb_s is not None:
             self._next_ts_s = now_s + self.cfg.timesync_period_s
             out.mavlink.append(c.timesync(*self.timesync.request(int(now_s * 1e9))))

@@ -41,8 +41,10 @@ MAV_CMD_NAV_LAND = 21
 MAV_CMD_NAV_TAKEOFF = 22
 MAV_CMD_DO_SET_MODE = 176
 MAV_CMD_COMPONENT_ARM_DISARM = 400
+MAV_CMD_SET_MESSAGE_INTERVAL = 511
 MAV_CMD_REQUEST_MESSAGE = 512
 MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN = 49
+MAVLINK_MSG_ID_ATTITUDE_QUATERNION = 31
 MAV_RESULT_ACCEPTED = 0
 MAV_LANDED_STATE_UNDEFINED = 0
 MAV_LANDED_STATE_IN_AIR = 2
@@ -358,6 +360,11 @@ class MavlinkCodec:
         """MAV_CMD_REQUEST_MESSAGE: the autopilot sends that message once (e.g. 49,
         GPS_GLOBAL_ORIGIN)."""
         return self.command_long(MAV_CMD_REQUEST_MESSAGE, float(msg_id))
+
+    def set_message_interval(self, msg_id: int, interval_us: float) -> bytes:
+        """MAV_CMD_SET_MESSAGE_INTERVAL: stream ``msg_id`` every ``interval_us`` µs on this
+        link (-1 off, 0 the autopilot's default rate)."""
+        return self.command_long(MAV_CMD_SET_MESSAGE_INTERVAL, float(msg_id), float(interval_us))
 
     def timesync(self, tc1: int, ts1: int) -> bytes:
         """TIMESYNC: a request is (0, our_ns); a reply is (our_ns, their ts1)."""

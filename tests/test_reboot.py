@@ -14,6 +14,8 @@ from pymavlink.dialects.v20 import common as mav2
 from companion.core import Outbox
 from companion.mavlink_codec import MODE_HOLD, MODE_OFFBOARD
 from companion.session import Phase
+from companion.streams import MAV_CMD_SET_MESSAGE_INTERVAL as SET_MESSAGE_INTERVAL
+from companion.streams import stream_rates
 from formation.scenario import load_scenario
 from sitl_shim.vehicle import Vehicle
 from tests.helpers import PAPER10
@@ -85,7 +87,10 @@ def test_companion_notices_a_reboot_mid_flight_and_waits_for_a_new_start() -> No
     assert json.loads(p.core.telemetry().encode())["autopilot_reboots"] == 1
     p.run(8.0)
     # no mode, arm or takeoff request after the reboot: the vehicle stays disarmed in Hold
-    assert [c for t, c in p.commands if t > t_reboot] == []
+    after = [c for t, c in p.commands if t > t_reboot]
+    assert [c for c in after if c != SET_MESSAGE_INTERVAL] == []
+    # only the telemetry rates, asked again: a rebooted autopilot forgot them
+    assert after.count(SET_MESSAGE_INTERVAL) == len(stream_rates(False))
     st = p.veh.snapshot()
     assert not st.armed and st.custom_mode == MODE_HOLD
     assert p.core.session.phase is Phase.EXTERNAL
@@ -117,7 +122,9 @@ def test_a_restarted_companion_waits_for_start_before_taking_over_an_armed_vehic
     assert p.veh.snapshot().armed  # airborne spawn: armed, hovering in Hold
     p.run(6.0)
     assert p.core.session.phase is Phase.EXTERNAL
-    assert p.commands == [] and p.veh.snapshot().custom_mode == MODE_HOLD
+    # nothing but the telemetry rates (companion.streams): no mode, arm or takeoff
+    assert {c for _, c in p.commands} == {SET_MESSAGE_INTERVAL}
+    assert p.veh.snapshot().custom_mode == MODE_HOLD
     ack = p.command("start", t0_s=p.t + 0.5)
     assert ack[0]["ok"], ack
     p.run(5.0, until=lambda: p.core.session.phase is Phase.FORMATION)
