@@ -5,8 +5,9 @@
 
 1. ``sitl-shim`` (lockstep by default) recording ``OUT/<ctrl>/truth.npz`` on a free block of
    MAVLink UDP ports (or ``Flight.base_port``),
-2. one ``companion`` per vehicle recording ``OUT/<ctrl>/companion-<id>.npz``, started one at a
-   time (each waits for the previous child's first MQTT message),
+2. one ``companion`` per vehicle recording ``OUT/<ctrl>/companion-<id>.npz``, all at once
+   (``FlightOptions.stagger`` False: Mosquitto) or one at a time, each after the previous
+   child's first MQTT message (the embedded amqtt broker),
 3. the core decides (ready → start → progress → hold); crashes and a lost broker are fed to it,
 4. finally (always): SIGTERM the companions, then the shim (it flushes its record); SIGKILL
    after ``Timeouts``. Logs go to ``OUT/<ctrl>/logs/<name>.log``; ``OUT/<ctrl>/run.json`` says
@@ -390,6 +391,10 @@ class FlightOptions:
     # simulation only: up to this many companions share one process (``companion-host``); 1 =
     # one ``companion`` process per vehicle, as on the vehicles (default)
     companions_per_process: int = 1
+    # start the shim and the companions one at a time, each after the previous one's first
+    # MQTT message (the embedded amqtt broker can drop a session whose connection overlaps
+    # another client's subscribe); False: all at once (Mosquitto: `fleet run` sets it)
+    stagger: bool = True
 
 
 async def fly_once(
@@ -491,9 +496,11 @@ async def fly_once(
             say(f"[{paths.controller}] shim pid {shim.pid} ({what}), log {shim.log_path}")
             # one client connecting at a time: amqtt 0.12 can drop a session whose connection
             # overlaps another client's subscribe ("dictionary changed size during iteration")
-            await until(
-                lambda: core.shim_t_s is not None or shim.returncode is not None, STAGGER_TIMEOUT_S
-            )
+            if options.stagger:
+                await until(
+                    lambda: core.shim_t_s is not None or shim.returncode is not None,
+                    STAGGER_TIMEOUT_S,
+                )
             comp_extra = list(options.companion_extra)
             hosted = options.companions_per_process > 1
             for group in process_groups(sc.ids, options.companions_per_process):
@@ -515,6 +522,8 @@ async def fly_once(
                     argv = [*prog, *argvs[0]]
                 child = sup.spawn(name, argv, paths.logs / f"{name}.log")
                 companions.append(name)
+                if not options.stagger:
+                    continue
                 await until(
                     lambda g=group, c=child: (
                         all(core.vehicles[v].state != "unknown" for v in g)

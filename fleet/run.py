@@ -389,6 +389,9 @@ async def _run_all(
                     shim_extra=sec.shim,
                     companion_extra_of=sec.companion,
                     companions_per_process=companions_per_process,
+                    # our Mosquitto takes every client at once; the embedded amqtt broker and
+                    # a broker we do not know get them one at a time
+                    stagger=embedded is None or embedded.kind != "mosquitto",
                 ),
                 stop_event=stop,
             )

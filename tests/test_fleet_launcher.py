@@ -135,6 +135,7 @@ async def _fly(
     programs: Programs,
     duration_s: float = 3.0,
     timeouts: Timeouts | None = None,
+    stagger: bool = True,
 ):  # type: ignore[no-untyped-def]
     out = tmp_path / "out"
     scp = write_effective_scenario(sc, out)
@@ -148,6 +149,7 @@ async def _fly(
                     ready_s=20.0, ack_s=5.0, stall_s=10.0, hold_s=3.0, stop_companions_s=2.0
                 ),
                 programs=programs,
+                stagger=stagger,
             ),
             log=lines.append,
         ),
@@ -157,11 +159,12 @@ async def _fly(
 
 
 @pytest.mark.integration
+@pytest.mark.parametrize("stagger", [True, False], ids=["one-at-a-time", "all-at-once"])
 async def test_protocol_start_progress_hold(
-    sc: Scenario, tmp_path: Path, mosquitto: tuple[str, int], fakes: Programs
+    sc: Scenario, tmp_path: Path, mosquitto: tuple[str, int], fakes: Programs, stagger: bool
 ) -> None:
     before = _descendant_pids()
-    res, lines, out = await _fly(sc, tmp_path, mosquitto, fakes, duration_s=3.0)
+    res, lines, out = await _fly(sc, tmp_path, mosquitto, fakes, duration_s=3.0, stagger=stagger)
     assert res.ok, (res.reason, res.problems, lines)
     assert res.reason == "flight time 3 s reached"
     assert res.t0_s is not None and res.last_sim_t_s is not None
