@@ -26,7 +26,7 @@ import argparse
 import os
 import ssl
 import stat
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -307,3 +307,44 @@ def no_delay(client: Any) -> bool:
     except OSError:
         return False
     return True
+
+
+def _cork(sock: Any, on: bool) -> bool:
+    import socket
+
+    cork = getattr(socket, "TCP_CORK", None)
+    if cork is None or sock is None:
+        return False
+    if getattr(sock, "family", None) not in (socket.AF_INET, socket.AF_INET6):
+        return False
+    try:
+        sock.setsockopt(socket.IPPROTO_TCP, cork, 1 if on else 0)
+    except OSError:
+        return False
+    return True
+
+
+async def publish_batch(client: Any, batch: Sequence[tuple[str, bytes]]) -> None:
+    """Publish QoS-0 ``(topic, payload)`` messages in order, in as few TCP segments as fit
+    (Linux TCP_CORK around the batch, released once the last one is written): one bearing
+    frame per vehicle per step went out as one segment each, every one a loopback delivery
+    and a broker wakeup. Only the last message waits for aiomqtt's publish confirmation (the
+    ones before it are queued with paho first, in order). ``aiomqtt.MqttError`` as
+    ``client.publish`` raises it."""
+    if not batch:
+        return
+    import aiomqtt
+    import paho.mqtt.client as paho_mqtt
+
+    paho = client._client
+    corked = len(batch) > 1 and _cork(paho.socket(), True)
+    try:
+        for topic, payload in batch[:-1]:
+            info = paho.publish(topic, payload, qos=0)
+            if info.rc != paho_mqtt.MQTT_ERR_SUCCESS:
+                raise aiomqtt.MqttCodeError(info.rc, "Could not publish message")
+        topic, payload = batch[-1]
+        await client.publish(topic, payload, qos=0)
+    finally:
+        if corked:
+            _cork(paho.socket(), False)

@@ -33,7 +33,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from formation.errors import ConfigError
-from formation.mqtt import BrokerSpec, is_refusal, no_delay, refusal_text
+from formation.mqtt import BrokerSpec, is_refusal, no_delay, publish_batch, refusal_text
 from formation.rotations import dcm_from_euler
 from formation.scenario import Agent, Scenario
 from sitl_shim.clock import SimClock, missing_answers
@@ -210,20 +210,15 @@ class MqttPublisher:
                         batch = [await self._q.get()]
                         while not self._q.empty():
                             batch.append(self._q.get_nowait())
-                        # one await per batch, not per message: aiomqtt waits for paho's
-                        # write callback, which costs event-loop turns the physics needs
-                        results = await asyncio.gather(
-                            *(client.publish(t, p, qos=0) for t, p in batch),
-                            return_exceptions=True,
-                        )
-                        for r in results:
-                            if isinstance(r, BaseException):
-                                self.stats["dropped"] += 1
-                            else:
-                                self.stats["published"] += 1
-                        for r in results:
-                            if isinstance(r, BaseException):
-                                raise r
+                        # one await per batch, not per message (aiomqtt waits for paho's
+                        # write callback, which costs event-loop turns the physics needs),
+                        # and the batch in as few TCP segments as fit (formation.mqtt)
+                        try:
+                            await publish_batch(client, batch)
+                        except aiomqtt.MqttError:
+                            self.stats["dropped"] += len(batch)
+                            raise
+                        self.stats["published"] += len(batch)
             except aiomqtt.MqttError as exc:
                 if is_refusal(exc):
                     if self.stats["errors"] % 10 == 0:
