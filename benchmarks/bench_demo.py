@@ -1,5 +1,7 @@
 """Benchmark: `make demo` — `fleet run configs/paper10.yaml --controller both` — wall time,
 per-flight wall time and sim/wall ratio, and how close the stack's e_m is to `fleet lab`.
+Per flight also the formation's own wall time (from the launcher's "ready ... start" line to
+its "flight time ... reached" line, read from its stderr as it comes) and sim/wall over it.
 
 Writes benchmarks/results/demo.json. Goals (issue 4): under 10 minutes on the 2-core reference
 machine; median e_m within 5 % of the lab for both controllers (ideal shim, lockstep).
@@ -14,6 +16,7 @@ import argparse
 import json
 import os
 import platform
+import re
 import resource
 import subprocess
 import sys
@@ -63,7 +66,18 @@ def one_run(args: argparse.Namespace, broker: str) -> dict[str, Any]:
     load0 = os.getloadavg()
     ru0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
-    proc = subprocess.run(cmd, cwd=ROOT, check=False, timeout=1800)
+    proc = subprocess.Popen(cmd, cwd=ROOT, stderr=subprocess.PIPE, text=True)
+    assert proc.stderr is not None
+    starts: dict[str, float] = {}
+    ends: dict[str, float] = {}
+    for line in proc.stderr:  # the launcher's progress, passed on, timed as it comes
+        sys.stderr.write(line)
+        m = re.match(r"\[(\w+)\] ", line)
+        if m and "companions ready at sim t" in line:
+            starts.setdefault(m.group(1), time.perf_counter())
+        elif m and "s reached: holding" in line:
+            ends.setdefault(m.group(1), time.perf_counter())
+    proc.wait(timeout=1800)
     wall = time.perf_counter() - t0
     ru = resource.getrusage(resource.RUSAGE_CHILDREN)
     out = Path(args.out_dir)
@@ -85,9 +99,14 @@ def one_run(args: argparse.Namespace, broker: str) -> dict[str, Any]:
             if k not in s:
                 continue
             run = json.loads((out / k / "run.json").read_text())
+            formation_wall = ends[k] - starts[k] if k in starts and k in ends else None
             result[k] = {
                 "flight_wall_s": run["wall_s"],
                 "sim_per_wall": round(float(run["duration_s"]) / float(run["wall_s"]), 3),
+                "formation_wall_s": None if formation_wall is None else round(formation_wall, 2),
+                "formation_sim_per_wall": None
+                if formation_wall is None
+                else round(float(run["duration_s"]) / formation_wall, 3),
                 "lockstep_timeouts": run["lockstep_timeouts"],
                 "stack_table_ii": s[k]["table_ii"],
                 "lab_table_ii": s.get("lab", {}).get(k, {}).get("table_ii"),
