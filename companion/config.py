@@ -83,6 +83,14 @@ def desired_distances_of(sc: Scenario, agent_id: int) -> dict[int, float]:
     }
 
 
+def edge_weights_of(sc: Scenario, agent_id: int) -> dict[int, float]:
+    """Each neighbour's weight in follower ``agent_id``'s sums: ``controller.leader_weight``
+    for a leader, 1 otherwise."""
+    lw = float(sc.controller.leader_weight)
+    leaders = set(sc.leader_ids)
+    return {j: (lw if j in leaders else 1.0) for j in sc.neighbours(agent_id)}
+
+
 def follower_group_for(
     sc: Scenario, agent_ids: Sequence[int], controller: Controller, stale_after_s: float = 0.5
 ) -> FollowerGroup:
@@ -95,6 +103,7 @@ def follower_group_for(
         estimator_for(sc),
         stale_after_s=stale_after_s,
         distances_m=[desired_distances_of(sc, a) for a in agent_ids],
+        weights=[edge_weights_of(sc, a) for a in agent_ids],
     )
 
 
@@ -110,6 +119,7 @@ def follower_for(
         estimator_for(sc),
         stale_after_s=stale_after_s,
         distances_m=desired_distances_of(sc, agent_id),
+        weights=edge_weights_of(sc, agent_id),
     )
 
 

@@ -15,6 +15,11 @@ The follower knows what it commands: every command it computes is passed to each
 its known input (``RateEstimator.known_input``), and a caller that sends something else (a zero
 setpoint outside the formation) says so with ``note_command``. ``distances_m`` gives each
 neighbour's prior distance (the desired one) to the estimators that use it.
+
+``weights`` (default 1 on every edge) weigh the edges in both sums, ``e_i = −Σ_j w_ij (g_ij −
+g*_ij)`` and ``ε_i = −Σ_j w_ij ġ_ij``, so ε stays the rate of e; any positive weights keep the
+equilibrium (the weighted bearing Laplacian has the unweighted one's null space). The scenario's
+``controller.leader_weight`` weighs the edges to leaders, which carry the formation's motion.
 """
 
 from __future__ import annotations
@@ -84,6 +89,7 @@ class FollowerGroup:
         estimator_factory: Callable[..., RateEstimator],
         stale_after_s: float = 0.5,
         distances_m: Sequence[Mapping[int, float] | None] | None = None,
+        weights: Sequence[Mapping[int, float] | None] | None = None,
     ) -> None:
         if len(desired) != len(agent_ids):
             raise ValueError("one desired-bearing map per follower")
@@ -111,6 +117,19 @@ class FollowerGroup:
                 for dm, nb in zip(distances_m, self.neighbours, strict=True)
                 for j in nb
             ]
+        self.weights: FloatArray | None = None  # (m, 1) per edge, None: all 1
+        if weights is not None:
+            w = np.array(
+                [
+                    1.0 if wm is None else float(wm.get(j, 1.0))
+                    for wm, nb in zip(weights, self.neighbours, strict=True)
+                    for j in nb
+                ]
+            )
+            if not bool(np.all(np.isfinite(w) & (w > 0))):
+                raise ValueError("edge weights must be finite and > 0")
+            if bool(np.any(w != 1.0)):
+                self.weights = w[:, None]
         self._check(controller)
         self.controller = controller
         self.estimators: RateEstimators = estimator_batch(estimator_factory, dist, self.m)
@@ -158,6 +177,9 @@ class FollowerGroup:
             healthy = ~np.logical_or.reduceat(stale, self.starts)
         else:
             healthy = self._all_healthy
+        if self.weights is not None:
+            diff = diff * self.weights
+            rates = rates * self.weights
         e = -np.add.reduceat(diff, self.starts, axis=0)
         eps = -np.add.reduceat(rates, self.starts, axis=0)
         out = self.controller.update_batch(t_s, e, eps, healthy if any_stale else None)
@@ -177,6 +199,7 @@ class BearingFollower:
         estimator_factory: Callable[..., RateEstimator],
         stale_after_s: float = 0.5,
         distances_m: Mapping[int, float] | None = None,
+        weights: Mapping[int, float] | None = None,
     ) -> None:
         self.agent_id = agent_id
         self.group = FollowerGroup(
@@ -186,6 +209,7 @@ class BearingFollower:
             estimator_factory,
             stale_after_s,
             None if distances_m is None else [distances_m],
+            None if weights is None else [weights],
         )
         self.neighbours = self.group.neighbours[0]
         self._col = {j: i for i, j in enumerate(self.neighbours)}

@@ -47,6 +47,7 @@ BOUNDS: dict[str, tuple[float, float, str]] = {
     "lipschitz": (0.01, 100.0, "log"),
     "lead_s": (0.0, 0.6, "lin"),
     "tau_s": (0.0, 1.0, "lin"),
+    "leader_weight": (0.2, 10.0, "log"),
 }
 ESTIMATOR_PARAMS = {
     "fd": (),

@@ -361,6 +361,8 @@ class Controller(Spec):
     sta: StaGains
     pd: PdGains
     limits: Limits = Limits()
+    # weight of a follower's edges to leaders in e and ε (1: the paper's sums; docs/control.md)
+    leader_weight: Pos = 1.0
 
 
 class FdEstimator(Spec):

@@ -210,6 +210,7 @@ def _frames(
         ("pd", []),
         ("sta", ["estimator.kind=input_kalman"]),
         ("sta", ["estimator.kind=kalman"]),
+        ("sta", ["estimator.kind=input_kalman", "controller.leader_weight=2.5"]),
     ],
 )
 def test_group_equals_followers_one_by_one(kind: str, overrides: list[str]) -> None:
