@@ -318,6 +318,91 @@ def find_base_port(
     raise ConfigError("--base-port", f"no free block of UDP ports found from {start}")
 
 
+#: held by the `fleet run` that is choosing a free UDP block, until its processes have bound it
+PORT_LOCK_NAME = "bearing-formation-udp-ports.lock"
+PORT_LOCK_WAIT_S = 30.0  # for another run to bind its block; then choose without the lock
+PORT_BIND_WAIT_S = 15.0  # for our own shim and companions to bind theirs
+
+
+class PortChoiceLock:
+    """Serialises the choice of a free UDP block between the `fleet run`s of one machine.
+
+    ``find_base_port`` sees a block as free until the flight's shim and companions have bound
+    it, seconds later, so two runs started together chose the same block and one of them
+    crashed ("Address already in use"). A run holds this lock (``flock`` on a file in the
+    temporary directory: released by the kernel if the process dies) from its choice until its
+    ports are bound, so the next run's choice sees them taken. Waiting is async (the caller's
+    broker session keeps running); after ``PORT_LOCK_WAIT_S`` the run goes on without it and
+    says so.
+    """
+
+    def __init__(self, path: Path | None = None) -> None:
+        import tempfile
+
+        self.path = path or Path(tempfile.gettempdir()) / PORT_LOCK_NAME
+        self._file: Any = None
+
+    async def acquire(self, wait_s: float = PORT_LOCK_WAIT_S) -> bool:
+        import fcntl
+
+        f = open(self.path, "a+")  # noqa: SIM115 (held until release)
+        deadline = time.monotonic() + wait_s
+        while True:
+            try:
+                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                if time.monotonic() >= deadline:
+                    f.close()
+                    return False
+                await asyncio.sleep(0.05)
+                continue
+            self._file = f
+            return True
+
+    def release(self) -> None:
+        import fcntl
+
+        if self._file is not None:
+            fcntl.flock(self._file, fcntl.LOCK_UN)
+            self._file.close()
+            self._file = None
+
+
+async def choose_block(
+    ids: Sequence[int], lock: PortChoiceLock, say: Callable[[str], None]
+) -> tuple[int, list[int]]:
+    """The first free UDP block (``find_base_port``) and its ports, chosen under ``lock``,
+    which the caller releases once its processes have bound them (``release_when_bound``)."""
+    if not await lock.acquire():
+        say(
+            f"another fleet run held {lock.path} for {PORT_LOCK_WAIT_S:g} s: choosing a UDP "
+            "block without it"
+        )
+    base = find_base_port(ids)
+    return base, mavlink_ports(base, ids)
+
+
+async def release_when_bound(
+    lock: PortChoiceLock,
+    ports: Sequence[int],
+    gave_up: Callable[[], bool],
+    timeout_s: float = PORT_BIND_WAIT_S,
+) -> None:
+    """Release ``lock`` once every port of the block is bound (by our shim and companions),
+    ``gave_up()`` (a child crashed) or after ``timeout_s``."""
+    deadline = time.monotonic() + timeout_s
+    while ports and time.monotonic() < deadline and not gave_up():
+        if first_free_port(ports) is None:
+            break
+        await asyncio.sleep(0.05)
+    lock.release()
+
+
+def first_free_port(ports: Sequence[int], host: str = "127.0.0.1") -> int | None:
+    """The first of ``ports`` that nobody has bound on ``host`` (UDP), None if all are bound."""
+    return next((p for p in ports if udp_ports_free([p], host)), None)
+
+
 def check_base_port(base: int, ids: Sequence[int], host: str = "127.0.0.1") -> None:
     """Refuse a ``--base-port`` whose block is out of range or (partly) taken, naming the port
     and the way out (ConfigError on ``--base-port``)."""
@@ -425,6 +510,7 @@ async def fly_once(
     exit_codes: dict[str, int] = {}
     companions: list[str] = []  # the companion processes' names, as started
     px4s: dict[int, Any] = {}
+    port_lock = PortChoiceLock()
     try:
         if flight.px4_dir is not None:  # the autopilots first: they boot for ~5-10 s
             say(f"[{paths.controller}] starting {sc.n} PX4 SITL+SIH instances ...")
@@ -475,8 +561,14 @@ async def fly_once(
                 return bool(cond())
 
             links: dict[int, list[str]] = {}
+            block: list[int] = []  # the UDP ports our processes bind, for the port lock
             if flight.px4_dir is None:
-                base = base_port if base_port is not None else find_base_port(sc.ids)
+                if base_port is None:
+                    base, block = await choose_block(
+                        sc.ids, port_lock, lambda t: say(f"[{paths.controller}] {t}")
+                    )
+                else:
+                    base = base_port
                 shim_args = [*options.shim_extra, "--base-port", str(base)]
                 links = {v: ["--mavlink", f"udpin://127.0.0.1:{base + v - 1}"] for v in sc.ids}
                 what = f"MAVLink base port {base}"
@@ -531,6 +623,8 @@ async def fly_once(
                     ),
                     STAGGER_TIMEOUT_S * len(group),
                 )
+            # the next run may choose once our block is bound (or a child crashed)
+            await release_when_bound(port_lock, block, lambda: bool(sup.crashed()))
             k = len(companions)
             what = f" in {k} process{'es' if k > 1 else ''}" if k != sc.n else ""
             say(f"[{paths.controller}] {sc.n} companions started{what}; waiting for 'ready'")
@@ -574,6 +668,7 @@ async def fly_once(
         problems.append(f"PX4: {exc}")
         say(f"[{paths.controller}] PX4 did not start: {exc}")
     finally:
+        port_lock.release()  # idempotent: normally released once the block was bound
         # companions first (they request Hold and confirm it while the shim still runs),
         # then the shim (SIGTERM: it writes its record)
         exit_codes.update(
