@@ -9,8 +9,10 @@ partner whoever last sent a valid message instead, for companions that may come 
 new address.
 
 ``MavlinkCodec`` is the sans-I/O part: a pymavlink ``MAVLink`` object used as a codec (own
-sequence number per vehicle, robust parsing). Each datagram is parsed on its own: bytes left
-over from a truncated frame are dropped with the datagram instead of swallowing the next one.
+sequence number per vehicle, robust parsing; a datagram that is one good frame of a hot type
+is decoded by ``sitl_shim.mavlink_fast.decode_single`` into the same message). Each datagram
+is parsed on its own: bytes left over from a truncated frame are dropped with the datagram
+instead of swallowing the next one.
 Garbage never raises: bad frames, unknown message ids and handler errors are counted in
 ``stats``. ``MavlinkUdpEndpoint`` is the thin asyncio transport around it.
 """
@@ -28,7 +30,7 @@ from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from sitl_shim.mavlink_fast import FRAMER_OF
+from sitl_shim.mavlink_fast import FRAMER_OF, decode_single
 from sitl_shim.signing import SignatureCheck
 
 log = logging.getLogger("sitl_shim.udp")
@@ -97,6 +99,13 @@ class MavlinkCodec:
         self.stats["rx_bytes"] += len(data)
         if self._rx.buf_len() > 0:  # a truncated frame from the last datagram
             self._rx = self._new_rx()
+        if self.signing is None:
+            # the common case, one good frame of a hot type: pymavlink's message at a fraction
+            # of its CPU (sitl_shim.mavlink_fast); anything else is pymavlink's below
+            m = decode_single(data)
+            if m is not None:
+                self.stats["rx_msgs"] += 1
+                return [m]
         try:
             msgs = self._rx.parse_buffer(data) or []
         except Exception:  # robust parsing should not raise; never let it escape anyway

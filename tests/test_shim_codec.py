@@ -5,12 +5,14 @@ from __future__ import annotations
 
 import math
 import random
+import struct
+from typing import Any
 
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mavlink
 
-from sitl_shim.mavlink_fast import FAST_IDS, FRAMERS
+from sitl_shim.mavlink_fast import FAST_IDS, FRAMERS, RX_FAST_IDS, decode_single
 from sitl_shim.udp import MavlinkCodec
 from sitl_shim.vehicle import DEFAULT_RATES_HZ, Vehicle
 
@@ -166,3 +168,125 @@ def test_codec_frames_vehicle_telemetry_as_pymavlink_does() -> None:
             expected = bytes(m.pack(ref))
             ref.seq = (ref.seq + 1) % 256
             assert codec.encode(m) == expected, m.get_type()
+
+
+# -- the fast way in (sitl_shim.mavlink_fast.decode_single) builds pymavlink's message -------
+
+
+def _pymavlink_decode(data: bytes) -> list[Any]:
+    """What the codec did before the fast path: a fresh robust pymavlink parser per datagram."""
+    rx = mavlink.MAVLink(None)
+    rx.robust_parsing = True
+    return rx.parse_buffer(data) or []
+
+
+def _state(m: Any) -> dict[str, Any]:
+    """Everything pymavlink sets on a decoded message, floats by their bits (NaN == NaN)."""
+    d = {}
+    for k, v in vars(m).items():
+        if k == "_header":
+            v = vars(v)
+        elif isinstance(v, float):
+            v = struct.pack("<d", v)
+        d[k] = v
+    return {"class": type(m), **d}
+
+
+def _pymavlink_stats(data: bytes) -> dict[str, int]:
+    """The codec's counters as its pymavlink-only decoding gave them."""
+    msgs = _pymavlink_decode(data)
+    bad = sum(isinstance(m, mavlink.MAVLink_bad_data) for m in msgs)
+    unknown = sum(isinstance(m, mavlink.MAVLink_unknown) for m in msgs)
+    return {"rx_bad": bad, "rx_unknown": unknown, "rx_msgs": len(msgs) - bad - unknown}
+
+
+_F32_EXTREMES = (3.4028234663852886e38, -3.4028234663852886e38, 1.401298464324817e-45, -0.0)
+
+
+def _rx_frames(rng: random.Random, n: int) -> list[tuple[int, bytes]]:
+    """Random frames of every fast type: MAVLink 2 and 1, random ids and sequence numbers,
+    fields random / zero (trailing zeros dropped) / NaN / inf / float32 extremes."""
+    out = []
+    for mid in RX_FAST_IDS:
+        cls = mavlink.mavlink_map[mid]
+        for k in range(n):
+            msg = _random_message(cls, rng, (0.0, 0.3, 0.8, 1.0)[k % 4])
+            for name, ftype in zip(cls.fieldnames, cls.fieldtypes, strict=True):
+                if ftype == "float" and rng.random() < 0.2:
+                    setattr(msg, name, rng.choice(_F32_EXTREMES))
+            link = mavlink.MAVLink(
+                None, srcSystem=rng.randint(1, 255), srcComponent=rng.randint(0, 255)
+            )
+            link.seq = rng.randrange(256)
+            out.append((mid, bytes(msg.pack(link, force_mavlink1=k % 5 == 4))))
+    return out
+
+
+def test_fast_decode_builds_pymavlink_message_for_every_fast_type() -> None:
+    rng = random.Random(21)
+    frames = _rx_frames(rng, 300)
+    assert {buf[0] for _, buf in frames} == {0xFD, 0xFE}  # both protocol versions
+    assert any(len(buf) < 12 + mavlink.mavlink_map[mid].unpacker.size for mid, buf in frames)
+    for mid, buf in frames:
+        fast = decode_single(buf)
+        (ref,) = _pymavlink_decode(buf)
+        assert fast is not None, (mid, buf.hex())
+        assert _state(fast) == _state(ref), (mid, buf.hex())
+        codec = MavlinkCodec(1)
+        (got,) = codec.decode(buf)
+        assert _state(got) == _state(ref)
+        assert codec.stats["rx_msgs"] == 1 and codec.stats["rx_bad"] == 0
+
+
+def test_fast_decode_leaves_everything_else_to_pymavlink_counted_as_before() -> None:
+    """Bad CRCs, wrong lengths, truncation, extra and garbage bytes, signed frames, several
+    frames, other types: the fast path declines and the codec counts them as pymavlink-only
+    decoding did (the same messages and the same rx_bad / rx_unknown / rx_msgs)."""
+    rng = random.Random(22)
+    frames = [buf for _, buf in _rx_frames(rng, 40)]
+    other = _frame(mavlink.MAVLink_param_request_list_message(1, 1))
+    signer = mavlink.MAVLink(None, srcSystem=3, srcComponent=191)
+    signer.signing.secret_key = bytes(32)
+    signer.signing.sign_outgoing = True
+    signed = bytes(mavlink.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3).pack(signer))
+    cases: list[tuple[str, bytes]] = [("other type", other), ("signed", signed)]
+    for buf in frames:
+        b = bytearray(buf)
+        b[-1 - rng.randrange(2)] ^= 1 << rng.randrange(8)
+        cases.append(("bad crc", bytes(b)))
+        b = bytearray(buf)
+        b[rng.randrange(1, len(b) - 2)] ^= 1 << rng.randrange(8)  # header or payload bit
+        cases.append(("flipped bit", bytes(b)))
+        b = bytearray(buf)
+        b[1] = (b[1] + rng.choice((-1, 1, 7))) % 256
+        cases.append(("wrong length", bytes(b)))
+        cases.append(("truncated", buf[: rng.randrange(1, len(buf))]))
+        cases.append(("extra byte", buf + bytes([rng.randrange(256)])))
+        cases.append(("garbage first", bytes(rng.randrange(256) for _ in range(5)) + buf))
+        cases.append(("two frames", buf + frames[rng.randrange(len(frames))]))
+        cases.append(("garbage", bytes(rng.randrange(256) for _ in range(len(buf)))))
+    declined = 0
+    for what, data in cases:
+        codec = MavlinkCodec(1)
+        got = codec.decode(data)
+        ref = _pymavlink_decode(data)
+        if decode_single(data) is None:
+            declined += 1
+        assert [_state(m) for m in got] == [
+            _state(m)
+            for m in ref
+            if not isinstance(m, (mavlink.MAVLink_bad_data, mavlink.MAVLink_unknown))
+        ], what
+        stats = {k: codec.stats[k] for k in ("rx_bad", "rx_unknown", "rx_msgs")}
+        assert stats == _pymavlink_stats(data), (what, data.hex())
+    assert declined == len(cases)  # (a flip that keeps the CRC good would be one frame again)
+    # the counting is exercised: bad CRCs and garbage prefixes are bad data
+    codec = MavlinkCodec(1)
+    b = bytearray(frames[0])
+    b[-1] ^= 0xFF
+    assert decode_single(bytes(b)) is None and codec.decode(bytes(b)) == []
+    assert codec.stats["rx_bad"] == 1
+    assert [m.get_type() for m in codec.decode(b"\x00\x01\x02" + frames[0])] == [
+        "SET_POSITION_TARGET_LOCAL_NED"
+    ]
+    assert codec.stats["rx_bad"] == 2
