@@ -295,7 +295,8 @@ class Shim:
         self.mqtt = MqttPublisher(o.broker_host, o.broker_port, ident, spec=o.broker)
         self.truth_feed: TruthFeed | None = None  # a partition's reader (started by run)
         self.ready = asyncio.Event()
-        self._wake = asyncio.Event()
+        self._wake = asyncio.Event()  # set when the lockstep gate may open
+        self._gate_waiting: set[int] = set()  # the gated vehicles it waits for, at the last look
         self._frame_index = 0
         self._next_frame_tick = 0
         self._ticks_per_step = max(1, round(1000.0 / self.options.physics_hz))
@@ -413,8 +414,15 @@ class Shim:
 
         def handle(msg: Any, addr: tuple[str, int]) -> list[Any]:
             replies = vehicle.handle(msg, self.clock.t_s)
-            if self.clock.gate is not None:
-                self._wake.set()
+            gate = self.clock.gate
+            if gate is not None and vid in self._gate_waiting:
+                # wake the held loop once, on the last answer (not on every message): only a
+                # message can answer, or ungate, a vehicle while the sim is held
+                gated, sp_ms = vehicle.gate_state()
+                if not missing_answers({vid: sp_ms}, (vid,) if gated else (), gate.frame_ms):
+                    self._gate_waiting.discard(vid)
+                    if not self._gate_waiting:
+                        self._wake.set()
             return replies
 
         return handle
@@ -448,6 +456,7 @@ class Shim:
                 missing = missing_answers(last_sp, gated, frame_ms)
                 verdict = self.clock.poll(wall, missing)
                 if not verdict.open:
+                    self._gate_waiting = set(verdict.missing)
                     self._wake.clear()
                     with contextlib.suppress(TimeoutError):
                         await asyncio.wait_for(self._wake.wait(), min(verdict.wait_s, 0.05))
