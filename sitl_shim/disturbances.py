@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -66,10 +66,18 @@ class Sinusoid:
     freq_hz: float
     phase_rad: float = 0.0
     offset_m_s2: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    # the tuples as arrays, built once (accel runs every physics step of every vehicle)
+    _offset: NDArray[Any] = field(init=False, repr=False, compare=False)
+    _amplitude: NDArray[Any] = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "_offset", np.array(self.offset_m_s2))
+        object.__setattr__(self, "_amplitude", np.array(self.amplitude_m_s2))
 
     def accel(self, t_s: float, pos_m: FloatArray) -> FloatArray:
         s = math.sin(2 * math.pi * self.freq_hz * t_s + self.phase_rad)
-        return np.array(self.offset_m_s2) + np.array(self.amplitude_m_s2) * s
+        out: FloatArray = self._offset + self._amplitude * s
+        return out
 
 
 @dataclass(frozen=True)

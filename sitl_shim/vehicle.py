@@ -763,7 +763,8 @@ class Vehicle:
                 and not ref.motors_off
             ):
                 d = np.asarray(self.disturbance.accel(now_s, m.pos_enu_m), dtype=float)
-                dist = d if d.shape == (3,) and np.isfinite(d).all() else np.zeros(3)
+                ok = d.shape == (3,) and all(map(math.isfinite, d.tolist()))  # (not np: faster)
+                dist = d if ok else np.zeros(3)
             self._dist = dist
             if self.nav == NavState.OFFBOARD:
                 self._update_yaw(dt_s)
