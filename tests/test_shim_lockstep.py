@@ -81,9 +81,20 @@ async def test_lockstep_gates_on_answers_and_counts_timeouts(mosquitto: tuple[st
                 await c.wait_for(
                     lambda m: m.get_type() == "HEARTBEAT" and m.custom_mode == OFFBOARD, 10.0
                 )
+            wakes = 0
+            set_wake = shim._wake.set
+
+            def counted_set() -> None:
+                nonlocal wakes
+                wakes += 1
+                set_wake()
+
+            shim._wake.set = counted_set  # type: ignore[method-assign]
             n0, g0 = len(resp.held), shim.clock.gates
             t0, s0 = time.monotonic(), shim.t_s
             await until(lambda: len(resp.held) >= n0 + 3 * 25, 10.0, "25 frames answered")
+            # the held loop is woken once per frame, by its last answer (not by every message)
+            assert 0 < wakes <= shim.clock.gates - g0 + 1
             # free-running between answered frames: paced, 25 frames (0.5 s of sim) would
             # take 2 s of wall time
             rate = (shim.t_s - s0) / (time.monotonic() - t0)
