@@ -34,7 +34,7 @@ from fleet.broker import BrokerAddress
 from fleet.launch_core import Finish, LaunchCore, Publish, Say, Timeouts
 from fleet.outcome import FlightStatus, flight_status
 from fleet.procs import Crash, Supervisor, describe_exit
-from fleet.px4 import Px4StartError
+from fleet.px4 import FileLock, Px4StartError
 from formation.errors import ConfigError
 from formation.mqtt import no_delay
 from formation.scenario import Scenario
@@ -340,32 +340,22 @@ class PortChoiceLock:
         import tempfile
 
         self.path = path or Path(tempfile.gettempdir()) / PORT_LOCK_NAME
-        self._file: Any = None
+        self._lock = FileLock(self.path)
 
     async def acquire(self, wait_s: float = PORT_LOCK_WAIT_S) -> bool:
-        import fcntl
-
-        f = open(self.path, "a+")  # noqa: SIM115 (held until release)
         deadline = time.monotonic() + wait_s
-        while True:
-            try:
-                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except OSError:
-                if time.monotonic() >= deadline:
-                    f.close()
-                    return False
-                await asyncio.sleep(0.05)
-                continue
-            self._file = f
-            return True
+        while not self._lock.try_acquire():
+            if time.monotonic() >= deadline:
+                return False
+            await asyncio.sleep(0.05)
+        return True
+
+    @property
+    def held(self) -> bool:
+        return self._lock.held
 
     def release(self) -> None:
-        import fcntl
-
-        if self._file is not None:
-            fcntl.flock(self._file, fcntl.LOCK_UN)
-            self._file.close()
-            self._file = None
+        self._lock.release()
 
 
 async def choose_block(

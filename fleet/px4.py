@@ -162,13 +162,17 @@ def instance_free(n: int, extra_ports: Iterable[int] = (), check_remote: bool = 
     return not instance_busy(n, extra_ports, check_remote)
 
 
-class _Claim:
-    """An exclusive flock on /tmp/px4sih-claim-N.lock, held while we own instance N."""
+class FileLock:
+    """An exclusive, non-blocking flock on ``path`` (created if missing); the kernel releases it
+    when the process dies. ``release`` is idempotent."""
 
-    def __init__(self, n: int) -> None:
-        self.n = n
-        self.path = Path(tempfile.gettempdir()) / f"px4sih-claim-{n}.lock"
+    def __init__(self, path: Path) -> None:
+        self.path = path
         self._fd: int | None = None
+
+    @property
+    def held(self) -> bool:
+        return self._fd is not None
 
     def try_acquire(self) -> bool:
         fd = os.open(self.path, os.O_CREAT | os.O_RDWR, 0o666)
@@ -187,6 +191,14 @@ class _Claim:
             fcntl.flock(self._fd, fcntl.LOCK_UN)
             os.close(self._fd)
             self._fd = None
+
+
+class _Claim(FileLock):
+    """An exclusive flock on /tmp/px4sih-claim-N.lock, held while we own instance N."""
+
+    def __init__(self, n: int) -> None:
+        super().__init__(Path(tempfile.gettempdir()) / f"px4sih-claim-{n}.lock")
+        self.n = n
 
 
 class Px4StartError(RuntimeError):

@@ -44,7 +44,7 @@ def test_a_held_lock_makes_the_next_run_wait_and_then_gives_way(tmp_path: Path) 
         await task
         c.release()
         c.release()  # idempotent
-        return gave_up, got, waited, a._file is None
+        return gave_up, got, waited, not a.held
 
     gave_up, got, waited, released = asyncio.run(scenario())
     assert gave_up and 0.3 <= waited < 1.0
