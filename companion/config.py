@@ -147,6 +147,9 @@ class CompanionConfig:
     form_up_settle_s: float = 1.0
     position_timeout_s: float = 0.5
     attitude_max_age_s: float = 0.1  # body frames: see companion.attitude
+    # utc clock: a frame older than this when it arrives is refused ("old"); see
+    # CompanionCore._frame (the sim clock cannot be late: lockstep waits for every answer)
+    max_frame_age_s: float = 0.25
     # ask the autopilot for only the telemetry we read (companion.streams); False: leave its
     # stream rates alone (another reader on the same link)
     request_streams: bool = True
@@ -202,6 +205,12 @@ def companion_config(
         )
     except ValueError as exc:
         raise ConfigError("companion", str(exc)) from None
+    if clock == "utc" and sc.sensors.latency_s >= t.max_frame_age_s:
+        raise ConfigError(
+            "companion.max_frame_age_s",
+            f"{t.max_frame_age_s:g} s is not above sensors.latency_s {sc.sensors.latency_s:g} s: "
+            "every bearing frame would arrive too old and be refused",
+        )
     return CompanionConfig(
         agent_id,
         drive,
@@ -218,5 +227,6 @@ def companion_config(
         form_up_settle_s=t.form_up_settle_s,
         position_timeout_s=t.position_timeout_s,
         attitude_max_age_s=t.attitude_max_age_s,
+        max_frame_age_s=t.max_frame_age_s,
         request_streams=request_streams,
     )

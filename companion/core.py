@@ -538,6 +538,15 @@ class CompanionCore:
             return Outbox()
         return self._frame(payload, now_s)
 
+    def _frame_age(self, t_s: float, now_s: float) -> float | None:
+        """How old a frame stamped ``t_s`` is on arrival [s], on the utc fleet clock; None on
+        the sim clock (a lockstep frame cannot be late: the simulation waits for its answer,
+        and the autopilot-time estimate there runs ahead of or behind a faster or slower
+        simulation)."""
+        if self.cfg.clock != "utc":
+            return None
+        return now_s + self.fleet_offset_s - t_s
+
     def _attitude_off(self) -> bool:
         """We asked the autopilot not to send ATTITUDE_QUATERNION (ENU bearings expected)."""
         p = self.streams
@@ -572,6 +581,22 @@ class CompanionCore:
                 log.warning("bearing frame rejected [%s] (#%d): %s", exc.reason, n, exc)
             return Outbox()
         t = frame.t_s
+        age = self._frame_age(t, now_s)
+        if age is not None and age > self.cfg.max_frame_age_s:
+            # seconds-old bearings steer a vehicle into where its neighbours were: refused, so
+            # that the follower holds once every neighbour's last fresh sample is stale
+            n = self.validator.rejected["old"] + 1
+            self.validator.rejected["old"] = n
+            if n <= 5 or n % 100 == 0:
+                log.warning(
+                    "bearing frame rejected [old] (#%d): t_s %.3f is %.3f s old on the fleet "
+                    "clock (companion.max_frame_age_s %g)",
+                    n,
+                    t,
+                    age,
+                    self.cfg.max_frame_age_s,
+                )
+            return Outbox()
         if frame.restarted:
             log.warning("the sensor clock restarted (t_s %.3f): estimators reset", t)
             self._last_seen.clear()
@@ -592,7 +617,7 @@ class CompanionCore:
             sp, step = self._command(t, now_s, rejected)
             out.merge(self._send_setpoint(sp, now_s))
             self._answered = t
-        self._record_row(frame.bearings, t, step)
+        self._record_row(frame.bearings, t, step, age)
         return out
 
     def _command(
@@ -697,7 +722,11 @@ class CompanionCore:
         return out
 
     def _record_row(
-        self, bearings: Mapping[int, FloatArray], t_s: float, step: FollowerStep | None
+        self,
+        bearings: Mapping[int, FloatArray],
+        t_s: float,
+        step: FollowerStep | None,
+        age_s: float | None = None,
     ) -> None:
         sp = self.last_sp
         if sp is not None and self.cfg.drive == "event" and self._answered != t_s:
@@ -721,6 +750,7 @@ class CompanionCore:
             bearings=bearings,
             rates=rates,
             nu=step.output.nu if step is not None else None,
+            age_ms=None if age_s is None else age_s * 1e3,
         )
 
     def on_command(self, payload: bytes | str, now_s: float) -> Outbox:

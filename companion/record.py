@@ -19,7 +19,9 @@ Columns: ``t_s (T,)`` frame times [s, fleet clock], ``e (T,3)``, ``eps (T,3)``,
 ``healthy (T,)``, ``phase (T,)`` int (names in meta), ``neighbours (k,)``, ``bearings
 (T,k,3)`` (NaN when missing), and beyond the contract: ``rates (T,k,3)`` estimated bearing
 rates [1/s], ``nu (T,3)`` the STA integral state (NaN for PD/leaders), ``latency_ms (T,)``
-frame-in → setpoint-out inside the process (NaN when no setpoint was sent for the frame).
+frame-in → setpoint-out inside the process (NaN when no setpoint was sent for the frame),
+``age_ms (T,)`` how old the frame was when it arrived, on the utc fleet clock (NaN on the sim
+clock).
 ``meta_json``: id, role, controller, t0_s, rejected counts by reason, phase names, and
 whatever the caller adds.
 
@@ -85,6 +87,7 @@ class FlightRecord:
             "rates": ((k, 3), np.float64, np.nan),
             "nu": ((3,), np.float64, np.nan),
             "latency_ms": ((), np.float64, np.nan),
+            "age_ms": ((), np.float64, np.nan),
         }
         self._grow()
 
@@ -117,6 +120,7 @@ class FlightRecord:
         rates: Mapping[int, Sequence[float] | FloatArray] | None = None,
         nu: Sequence[float] | FloatArray | None = None,
         latency_ms: float | None = None,
+        age_ms: float | None = None,
     ) -> None:
         """Add one row (a frame). Unknown neighbours and malformed vectors become NaN."""
         if self._n == self._cap:
@@ -135,6 +139,7 @@ class FlightRecord:
         a["healthy"][i] = bool(healthy)
         a["nu"][i] = _vec3(nu)
         a["latency_ms"][i] = np.nan if latency_ms is None else float(latency_ms)
+        a["age_ms"][i] = np.nan if age_ms is None else float(age_ms)
         for name, src in (("bearings", bearings), ("rates", rates)):
             for j, g in (src or {}).items():
                 k = self._col.get(int(j))

@@ -312,10 +312,14 @@ def _diagnostics(
     dt = np.diff(t_f)
     rejected: Counter[str] = Counter()
     comp: dict[str, Any] = {}
+    ages: list[FloatArray] = []
     for vid, (d, m) in records.items():
         t = np.asarray(d.get("t_s", np.zeros(0)), dtype=float) - t0
         sel = (t >= 0) & (t <= dur + 1e-9)
         n = int(np.sum(sel))
+        age = np.asarray(d.get("age_ms", np.zeros(0)), dtype=float)
+        if age.shape == t.shape:
+            ages.append(age[sel & np.isfinite(age)])
         info: dict[str, Any] = {"frames": n, "role": m.get("role")}
         for key in ("saturated", "healthy"):
             if key in d and np.asarray(d[key]).shape[:1] == t.shape and n:
@@ -336,6 +340,20 @@ def _diagnostics(
         "dynamics": meta.get("dynamics"),
         "companions": comp,
         "rejected": dict(rejected),
+        "frame_age_ms": _age_stats(np.concatenate(ages) if ages else np.zeros(0)),
+    }
+
+
+def _age_stats(age_ms: FloatArray) -> dict[str, float] | None:
+    """p50 / p99 / max of the bearing frames' age on arrival (utc clock; None on the sim
+    clock, where the records carry no age)."""
+    if not age_ms.size:
+        return None
+    p50, p99 = np.percentile(age_ms, [50, 99])
+    return {
+        "p50": round(float(p50), 1),
+        "p99": round(float(p99), 1),
+        "max": round(float(age_ms.max()), 1),
     }
 
 
@@ -747,17 +765,19 @@ def render_markdown(summary: dict[str, Any]) -> str:
             "## The flights",
             "",
             "| controller | status | t0 [s] | flown [s] | rows | frame dt [s] | lockstep | "
-            "lockstep timeouts | dynamics | rejected bearings |",
-            "|---|---|---:|---:|---:|---:|---|---:|---|---|",
+            "lockstep timeouts | dynamics | rejected bearings | frame age p50 / p99 / max [ms] |",
+            "|---|---|---:|---:|---:|---:|---|---:|---|---|---:|",
         ]
         for k in listed:
             d = st.get(k, {})
             rej = ", ".join(f"{r}: {c}" for r, c in sorted(d.get("rejected", {}).items())) or "0"
             status = flights[k]["text"] or flights[k]["status"]
+            fa = d.get("frame_age_ms")
+            age = f"{fa['p50']:g} / {fa['p99']:g} / {fa['max']:g}" if fa else "– (sim clock)"
             lines.append(
                 f"| {k.upper()} | {status} | {_f(d.get('t0_s'), 2)} | {_f(d.get('flown_s'), 2)} |"
                 f" {_f(d.get('rows'))} | {_f(d.get('frame_dt_s'), 4)} | {_f(d.get('lockstep'))} |"
-                f" {_f(d.get('lockstep_timeouts'))} | {_f(d.get('dynamics'))} | {rej} |"
+                f" {_f(d.get('lockstep_timeouts'))} | {_f(d.get('dynamics'))} | {rej} | {age} |"
             )
     held = [(k, st[k]["hold"]) for k in listed if st.get(k, {}).get("hold")]
     if held:

@@ -507,6 +507,10 @@ class CompanionTimings(Spec):
     # 2x this far apart, or held from one at most this old (fleet time); else the frame is
     # refused (stale_attitude)
     attitude_max_age_s: Pos = 0.1
+    # a bearing frame older than this on the fleet's utc clock when it reaches the companion
+    # (a backlog in the camera pipeline or the broker) is refused (reason "old"): the vehicle
+    # holds position once every neighbour's last fresh sample is stale_after_s old
+    max_frame_age_s: Pos = 0.25
 
 
 class Origin(Spec):

@@ -436,3 +436,72 @@ def test_with_a_geodetic_origin_the_local_frame_is_placed_by_the_ekf_origin(sc: 
     assert requested and requested[0].param1 == 49
     p.run(1.0)
     np.testing.assert_allclose(p.veh.snapshot().pos_enu_m, sco.agent(3).initial_m, atol=0.03)
+
+
+class LaggingPair(Pair):
+    """A pair on the utc fleet clock whose bearing frames arrive ``lag`` seconds after their
+    stamp (a backlog in the camera pipeline or the broker)."""
+
+    lag = 0.0
+
+    def frame_payload(self) -> bytes:
+        p = self.veh.snapshot().pos_enu_m
+        bearings = {
+            j: (q - p) / np.linalg.norm(q - p)
+            for j, q in self.others.items()
+            if j in self.sc.neighbours(self.id)
+        }
+        self.seq += 1
+        return encode_bearings(self.id, self.seq, round(self.t - self.lag, 3), bearings)
+
+
+def test_frames_older_than_max_frame_age_are_refused_and_the_follower_holds(sc: Scenario) -> None:
+    """utc clock: a frame that arrives more than companion.max_frame_age_s (0.25 s) after its
+    stamp is refused as "old" and counted; with every frame late the follower holds position
+    (STALE_HOLD, a position setpoint where it was), and resumes when frames are fresh again.
+    The record keeps every accepted frame's age."""
+    p = LaggingPair(sc, 3, companion_config(sc, 3, clock="utc"))
+    p.lag = 0.1
+    p.run(10.0, until=lambda: p.core.session.phase is Phase.READY)
+    p.command("start", t0_s=p.t)
+    p.run(1.0)
+    assert p.core.session.phase is Phase.FORMATION
+    assert p.core.validator.rejected["old"] == 0
+    age = p.core.record.arrays()["age_ms"]
+    np.testing.assert_allclose(age[np.isfinite(age)], 100.0, atol=1.5)
+    p.lag = 0.3  # the pipeline falls behind
+    where = p.veh.snapshot().pos_enu_m
+    p.run(3.0, until=lambda: p.core.session.phase is Phase.STALE_HOLD)
+    assert p.core.session.phase is Phase.STALE_HOLD
+    assert p.core.validator.rejected["old"] >= 40  # every frame since, at 50 Hz
+    sp = p.core.last_sp
+    assert sp is not None and sp.kind == "position"
+    assert np.linalg.norm(sp.pos + p.core.offset_enu - where) < 0.3
+    tel = json.loads(p.core.telemetry().encode())
+    assert tel["rejected"]["old"] == p.core.validator.rejected["old"]
+    p.lag = 0.05
+    p.run(5.0, until=lambda: p.core.session.phase is Phase.FORMATION)
+    assert p.core.session.phase is Phase.FORMATION
+
+
+def test_the_sim_clock_never_refuses_a_frame_as_old(sc: Scenario) -> None:
+    """Lockstep frames cannot be late (the simulation waits for their answer); on the sim
+    clock the age check is off and the record's age column is NaN."""
+    p = LaggingPair(sc, 3)
+    p.lag = 1.0
+    p.run(3.0)
+    assert p.core.validator.rejected["old"] == 0
+    assert len(p.core.record) > 100
+    assert np.isnan(p.core.record.arrays()["age_ms"]).all()
+
+
+def test_max_frame_age_must_exceed_the_sensor_latency() -> None:
+    from formation.errors import ConfigError
+
+    s = load_scenario(PAPER, ["sensors.latency_s=0.3"])
+    with pytest.raises(ConfigError, match=r"companion\.max_frame_age_s.*sensors\.latency_s 0\.3"):
+        companion_config(s, 3, clock="utc")
+    companion_config(s, 3, clock="sim")  # lockstep frames are never refused as old
+    companion_config(
+        load_scenario(PAPER, ["sensors.latency_s=0.3", "companion.max_frame_age_s=0.5"]), 3
+    )
