@@ -234,7 +234,8 @@ class CompanionCore:
         self._last_sp_sent_s: float | None = None
         self._alive_s = -math.inf
         self._ap_boot: tuple[float, float] | None = None  # (autopilot time [s], local now)
-        self._ap_latest_ms: int | None = None  # the latest time_boot_ms of the autopilot
+        # the latest time_boot_ms of the autopilot, per message type
+        self._ap_latest_ms: dict[str, int] = {}
         self.autopilot_reboots = 0
         self._next_hb_s = -math.inf
         self._next_ts_s = -math.inf
@@ -438,7 +439,7 @@ class CompanionCore:
             else:
                 tb = getattr(m, "time_boot_ms", None)
                 if isinstance(tb, int) and m.get_srcComponent() == 1:
-                    out.merge(self._check_reboot(tb, now_s))
+                    out.merge(self._check_reboot(kind, tb, now_s))
                     self._ap_boot = (tb / 1000.0, now_s)
                 if kind == "ATTITUDE_QUATERNION" and isinstance(tb, int):
                     self._on_attitude(m, tb, now_s)
@@ -502,21 +503,24 @@ class CompanionCore:
         log.info("arrived at the initial position (estimate %s)", np.round(p - target, 3))
         return self._apply(self.session.handle(Arrived(), now_s), now_s)
 
-    def _check_reboot(self, time_boot_ms: int, now_s: float) -> Outbox:
-        """The autopilot's clock going back by more than ``REBOOT_JUMP_MS``: it restarted (a
-        late UDP datagram is a few ms old, never seconds)."""
-        last = self._ap_latest_ms
-        self._ap_latest_ms = time_boot_ms if last is None else max(last, time_boot_ms)
+    def _check_reboot(self, kind: str, time_boot_ms: int, now_s: float) -> Outbox:
+        """The autopilot's clock going back by more than ``REBOOT_JUMP_MS`` within one message
+        type: it restarted (a late UDP datagram is a few ms old, never seconds). Per type,
+        because PX4 stamps some messages with their data's time, not the send time: on ten
+        loaded PX4 v1.16 instances one arrived stamped 2.4 s before the newest other message,
+        and a fleet-wide comparison took that for a reboot during takeoff."""
+        last = self._ap_latest_ms.get(kind)
         if last is None or time_boot_ms >= last - REBOOT_JUMP_MS:
+            self._ap_latest_ms[kind] = time_boot_ms if last is None else max(last, time_boot_ms)
             return Outbox()
-        self._ap_latest_ms = time_boot_ms
+        self._ap_latest_ms = {kind: time_boot_ms}  # every type starts again from the new boot
         self.autopilot_reboots += 1
         self.timesync = TimesyncEstimator()  # its offset was to the old boot's clock
         self.attitude.clear()
         if self.streams is not None and self.streams.started:  # it forgot the rates asked
             self.streams.restart()
         detail = (
-            f"autopilot rebooted (time_boot_ms {last} → {time_boot_ms}, "
+            f"autopilot rebooted ({kind}.time_boot_ms {last} → {time_boot_ms}, "
             f"reboot #{self.autopilot_reboots})"
         )
         log.error("%s: stopped commanding; only a fleet start flies it again", detail)

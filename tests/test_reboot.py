@@ -129,3 +129,25 @@ def test_a_restarted_companion_waits_for_start_before_taking_over_an_armed_vehic
     assert ack[0]["ok"], ack
     p.run(5.0, until=lambda: p.core.session.phase is Phase.FORMATION)
     assert p.core.session.phase is Phase.FORMATION and p.veh.snapshot().in_offboard
+
+
+def test_an_old_sample_of_another_message_type_is_not_a_reboot() -> None:
+    """PX4 stamps some messages with their data's time: one that arrives 2.4 s behind the
+    newest message of other types is no reboot; the same type going back by seconds is."""
+    sc = load_scenario(PAPER10)
+    p = Pair(sc, 3)
+    p.run(5.0, until=lambda: p.core.session.phase is Phase.READY)
+    p.run(5.0)
+    assert p.core.session.phase is Phase.READY
+    ap = mav2.MAVLink(None, srcSystem=3, srcComponent=1)
+    now_ms = round(p.t * 1000)
+
+    def deliver(msg: Any) -> None:
+        p.deliver(p.core.on_mavlink(bytes(msg.pack(ap)), p.t))
+
+    deliver(ap.distance_sensor_encode(now_ms - 2400, 10, 4000, 300, 0, 0, 25, 0))
+    assert p.core.autopilot_reboots == 0 and p.core.session.phase is Phase.READY
+    deliver(ap.distance_sensor_encode(now_ms - 2300, 10, 4000, 300, 0, 0, 25, 0))
+    assert p.core.autopilot_reboots == 0
+    deliver(ap.distance_sensor_encode(now_ms - 4000, 10, 4000, 300, 0, 0, 25, 0))
+    assert p.core.autopilot_reboots == 1 and p.core.session.phase is Phase.EXTERNAL
