@@ -26,7 +26,7 @@ from companion.core import CompanionCore, Outbox, Publication
 from companion.mavlink_codec import MavlinkSigning
 from companion.signing import TimestampFile
 from companion.transport import LinkError, MavlinkStream, open_stream
-from formation.mqtt import BrokerSpec, is_refusal, no_delay, refusal_text
+from formation.mqtt import BrokerSpec, direct_messages, is_refusal, no_delay, refusal_text
 from formation.scenario import Scenario
 
 log = logging.getLogger("companion")
@@ -78,9 +78,14 @@ class CompanionApp:
 
     # -- plumbing --------------------------------------------------------------------------
     async def _dispatch(self, out: Outbox) -> None:
+        self._dispatch_now(out)
+
+    def _dispatch_now(self, out: Outbox) -> None:
+        """Send the outbox: MAVLink to the link (``send`` never blocks), MQTT to the publisher's
+        queue; what the MQTT read callback uses (``_on_message``), where nothing may wait."""
         for b in out.mavlink:
             try:
-                await self.link.write(b)
+                self.link.send(b)
             except LinkError as exc:
                 log.error("MAVLink write failed: %s", exc)
                 break
@@ -213,6 +218,16 @@ class CompanionApp:
                     timeout=5.0,
                 ) as client:
                     no_delay(client)  # acks and statuses leave at once (formation.mqtt)
+                    # bearings and commands handled as paho decodes them, in arrival order
+                    direct_messages(
+                        client,
+                        {
+                            t.bearings: self._on_bearings,
+                            t.cmd_fleet: self._on_command,
+                            t.cmd_own: self._on_command,
+                        },
+                        log,
+                    )
                     await client.subscribe([(t.bearings, 0), (t.cmd_fleet, 1), (t.cmd_own, 1)])
                     await client.publish(t.status, core.status_payload(), qos=1, retain=True)
                     self.mqtt_connects += 1
@@ -245,29 +260,43 @@ class CompanionApp:
             backoff = min(backoff * 2, 2.0) if backoff < REFUSED_RETRY_S else backoff
 
     async def _receive(self, client: Any) -> None:
+        """Until the connection ends: the messages ``direct_messages`` did not take (all of
+        them if it could not attach to the client), by the same handlers."""
         core = self.core
         bearings, cmds = core.topics.bearings, (core.topics.cmd_fleet, core.topics.cmd_own)
         async for msg in client.messages:
-            t_in = time.perf_counter()
             topic = msg.topic.value
             payload = msg.payload if isinstance(msg.payload, bytes | str) else b""
-            try:
-                if topic == bearings:
-                    out = core.on_bearings(payload, self.clock())
-                elif topic in cmds:
-                    out = core.on_command(payload, self.clock())
-                else:
-                    continue
-            except Exception:
-                log.exception("error handling %s (ignored)", topic)
-                continue
-            await self._dispatch(out)
-            if out.setpoint:
-                ms = (time.perf_counter() - t_in) * 1e3
-                core.loop_ms = ms
-                core.record.update_last(latency_ms=ms)
-                if len(self.latencies_ms) < 100_000:
-                    self.latencies_ms.append(ms)
+            if topic == bearings:
+                self._on_bearings(payload)
+            elif topic in cmds:
+                self._on_command(payload)
+
+    def _on_bearings(self, payload: bytes | str) -> None:
+        """A bearing frame: the core's answer is sent before this returns (the setpoint's
+        latency, frame in → setpoint handed to the link, goes to the record)."""
+        t_in = time.perf_counter()
+        core = self.core
+        try:
+            out = core.on_bearings(payload, self.clock())
+        except Exception:
+            log.exception("error handling %s (ignored)", core.topics.bearings)
+            return
+        self._dispatch_now(out)
+        if out.setpoint:
+            ms = (time.perf_counter() - t_in) * 1e3
+            core.loop_ms = ms
+            core.record.update_last(latency_ms=ms)
+            if len(self.latencies_ms) < 100_000:
+                self.latencies_ms.append(ms)
+
+    def _on_command(self, payload: bytes | str) -> None:
+        try:
+            out = self.core.on_command(payload, self.clock())
+        except Exception:
+            log.exception("error handling a command (ignored)")
+            return
+        self._dispatch_now(out)
 
     async def _publisher(self, client: Any) -> None:
         import aiomqtt

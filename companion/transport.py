@@ -1,7 +1,9 @@
 """asyncio MAVLink transports behind one tiny stream interface (like httpcore's backends).
 
-``MavlinkStream``: ``read(timeout_s)`` → bytes (a datagram or a serial chunk), ``write(data)``,
-``aclose()``, ``get_extra_info(name)``. Implementations, opened by ``open_stream(url)``:
+``MavlinkStream``: ``read(timeout_s)`` → bytes (a datagram or a serial chunk), ``write(data)``
+(and ``send(data)``, the same without a coroutine: every transport here queues the bytes with
+the kernel or the event loop and returns), ``aclose()``, ``get_extra_info(name)``.
+Implementations, opened by ``open_stream(url)``:
 
 - ``udpin://HOST:PORT``  bind HOST:PORT and learn the autopilot's address from the first
   datagram in which the core found our autopilot (``confirm_peer()``; PX4 SITL's onboard link
@@ -42,6 +44,10 @@ class MavlinkStream(Protocol):
         ...
 
     async def write(self, data: bytes) -> None: ...
+
+    def send(self, data: bytes) -> None:
+        """``write`` without a coroutine (never blocks: queued for the kernel or the loop)."""
+        ...
 
     async def aclose(self) -> None: ...
 
@@ -173,6 +179,9 @@ class UdpStream:
         self.peer = addr
 
     async def write(self, data: bytes) -> None:
+        self.send(data)
+
+    def send(self, data: bytes) -> None:
         if self._p.closed.is_set():
             raise LinkError(f"{self.kind} socket closed")
         if self.peer is None:
@@ -227,6 +236,9 @@ class SerialStream:
         return data
 
     async def write(self, data: bytes) -> None:
+        self.send(data)
+
+    def send(self, data: bytes) -> None:
         try:
             self._w.write(data)
         except OSError as exc:
@@ -262,6 +274,9 @@ class MemoryStream:
         return await asyncio.wait_for(self._in.get(), timeout_s)
 
     async def write(self, data: bytes) -> None:
+        self.send(data)
+
+    def send(self, data: bytes) -> None:
         if self.closed:
             raise LinkError("memory stream closed")
         self._out.put_nowait(bytes(data))

@@ -23,10 +23,11 @@ certificate must name the host of the URL (checked).
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 import ssl
 import stat
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -348,3 +349,33 @@ async def publish_batch(client: Any, batch: Sequence[tuple[str, bytes]]) -> None
     finally:
         if corked:
             _cork(paho.socket(), False)
+
+
+def direct_messages(
+    client: Any, handlers: Mapping[str, Callable[[bytes], None]], log: logging.Logger
+) -> bool:
+    """Hand the messages of the exact topics of ``handlers`` to them as paho decodes them, on
+    the event loop's read callback, instead of through aiomqtt's queue and message iterator
+    (per message: an ``aiomqtt.Message``, a ``Topic``, a task and an ``asyncio.wait``); every
+    other topic still goes to ``client.messages``. The order of the handled messages is the
+    order they arrive in. A handler must not block; an exception in one is logged here, never
+    let through to paho (it would end the connection). False if ``client`` has no paho client
+    to attach to (then ``client.messages`` carries everything, as before)."""
+    paho = getattr(client, "_client", None)
+    fallback = getattr(paho, "on_message", None)
+    if paho is None or fallback is None:
+        return False
+    by_topic = {t.encode(): h for t, h in handlers.items()}
+
+    def on_message(c: Any, userdata: Any, message: Any) -> None:
+        handler = by_topic.get(message._topic)
+        if handler is None:
+            fallback(c, userdata, message)
+            return
+        try:
+            handler(message.payload)
+        except Exception:
+            log.exception("error handling a message on %s (ignored)", message.topic)
+
+    paho.on_message = on_message
+    return True
