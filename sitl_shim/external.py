@@ -258,7 +258,7 @@ async def run_external(
             if options.record_path is not None and now >= next_write:
                 next_write = now + options.record_every_s
                 arrays = record.arrays()
-                await asyncio.to_thread(write_npz_atomic, options.record_path, arrays)
+                await asyncio.to_thread(write_npz_atomic, options.record_path, arrays, False)
             k = max(k + 1, math.floor(time.time() / period))  # never try to catch up
     finally:
         if options.record_path is not None:

@@ -2,7 +2,8 @@
 
 ``GroundTruth`` accumulates one row per sensor frame from the vehicles' snapshots (pure);
 ``write_npz_atomic`` writes the columnar NPZ to a temporary file in the same directory and
-renames it over the target, so a reader never sees a half-written file. Arrays::
+renames it over the target, so a reader never sees a half-written file (the periodic saves of a
+running shim are uncompressed, the final one compressed: ``np.load`` reads both). Arrays::
 
     t_s (T,)  ids (n,)  pos_enu_m, vel_enu_m_s, acc_enu_m_s2, cmd_accel_enu_m_s2 (NaN when the
     setpoint is not an acceleration), cmd_vel_enu_m_s, dist_enu_m_s2 (T, n, 3)
@@ -69,6 +70,9 @@ class GroundTruth:
         self.meta: dict[str, Any] = dict(meta or {})
         self._t: list[float] = []
         self._vec: dict[str, list[NDArray[np.float64]]] = {k: [] for k in VEC_FIELDS}
+        # the rows of the earlier ``arrays()`` calls, stacked: each call stacks only the rows
+        # since the last one (the periodic saves stacked the whole flight on the event loop)
+        self._stacked: dict[str, NDArray[Any]] = {}
         self._mode: list[list[int]] = []
         self._armed: list[list[bool]] = []
         self._t_fleet: list[float] = []
@@ -86,8 +90,15 @@ class GroundTruth:
         if t_fleet_s is not None:
             self._t_fleet.append(float(t_fleet_s))
         self._t.append(float(t_s))
+        n = len(states)
         for k in VEC_FIELDS:
-            self._vec[k].append(np.stack([_vec(getattr(s, k)) for s in states]))
+            try:  # every vehicle's a 3-vector: one conversion for the row
+                row = np.array([getattr(s, k) for s in states], dtype=float)
+            except (TypeError, ValueError):
+                row = None
+            if row is None or row.shape != (n, 3):
+                row = np.stack([_vec(getattr(s, k)) for s in states])
+            self._vec[k].append(row)
         self._mode.append([int(s.custom_mode) & 0xFFFFFFFF for s in states])
         self._armed.append([bool(s.armed) for s in states])
 
@@ -99,13 +110,35 @@ class GroundTruth:
         }
         for k in VEC_FIELDS:
             rows = self._vec[k]
-            out[k] = np.stack(rows) if rows else np.zeros((0, n, 3))
-        out["custom_mode"] = np.asarray(self._mode, dtype=np.uint32).reshape(-1, n)
-        out["armed"] = np.asarray(self._armed, dtype=bool).reshape(-1, n)
+            done = self._stacked.get(k)
+            if rows:
+                new = np.stack(rows)
+                done = new if done is None else np.concatenate([done, new])
+                self._stacked[k] = done
+                rows.clear()
+            out[k] = _frozen(done) if done is not None else np.zeros((0, n, 3))
+        for key, rows2, dtype in (
+            ("custom_mode", self._mode, np.uint32),
+            ("armed", self._armed, bool),
+        ):
+            done = self._stacked.get(key)
+            if rows2 or done is None:
+                new = np.asarray(rows2, dtype=dtype).reshape(-1, n)
+                done = new if done is None else np.concatenate([done, new])
+                self._stacked[key] = done
+                rows2.clear()
+            out[key] = _frozen(done)
         if self._t_fleet:
             out["t_fleet_s"] = np.asarray(self._t_fleet, dtype=float)
         out["meta_json"] = np.asarray(json.dumps(self.meta, sort_keys=True))
         return out
+
+
+def _frozen(a: NDArray[Any]) -> NDArray[Any]:
+    """A read-only view (the record's own stacked rows are handed out without a copy)."""
+    v = a.view()
+    v.flags.writeable = False
+    return v
 
 
 def _create_temp(directory: Path, prefix: str) -> tuple[int, str]:
@@ -121,14 +154,22 @@ def _create_temp(directory: Path, prefix: str) -> tuple[int, str]:
     raise FileExistsError(f"no free temporary name in {directory}")
 
 
-def write_npz_atomic(path: str | Path, arrays: Mapping[str, NDArray[Any]]) -> None:
-    """Write ``arrays`` as a compressed NPZ at exactly ``path`` (no suffix added), atomically."""
+def write_npz_atomic(
+    path: str | Path, arrays: Mapping[str, NDArray[Any]], compress: bool = True
+) -> None:
+    """Write ``arrays`` as an NPZ at exactly ``path`` (no suffix added), atomically; compressed
+    unless ``compress`` is False (the periodic saves during a flight: compressing the whole
+    record again every 10 s took a twentieth of the shim's samples at 30 vehicles, on a
+    machine whose 2 cores the flight fills; the final save compresses)."""
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = _create_temp(p.parent, f".{p.name}.")
     try:
         with os.fdopen(fd, "wb") as f:
-            np.savez_compressed(f, **arrays)  # type: ignore[arg-type]
+            if compress:
+                np.savez_compressed(f, **arrays)  # type: ignore[arg-type]
+            else:
+                np.savez(f, **arrays)  # type: ignore[arg-type]
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, p)

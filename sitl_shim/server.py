@@ -670,7 +670,7 @@ class Shim:
 
         async def write() -> None:
             try:
-                await asyncio.to_thread(write_npz_atomic, path, arrays)
+                await asyncio.to_thread(write_npz_atomic, path, arrays, False)
             except OSError as exc:
                 log.error("cannot write the record %s: %s", path, exc)
 
