@@ -16,6 +16,7 @@ here, to NED (``ned = (y_enu, x_enu, -z_enu)``).
 from __future__ import annotations
 
 import math
+import struct
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -303,6 +304,25 @@ class MavlinkCodec:
         vel_ned: Sequence[float] = (0.0, 0.0, 0.0),
         acc_ned: Sequence[float] = (0.0, 0.0, 0.0),
     ) -> bytes:
+        if self.signing is None:  # one per bearing frame: framed here, pymavlink's bytes
+            payload = _SP_STRUCT.pack(
+                _boot_ms(time_boot_ms),
+                *pos_ned,
+                *vel_ned,
+                *acc_ned,
+                0.0,
+                0.0,
+                type_mask,
+                self.target_system,
+                self.target_component,
+                MAV_FRAME_LOCAL_NED,
+            )
+            body = payload.rstrip(b"\0") or payload[:1]  # MAVLink 2: trailing zeros dropped
+            head = _SP_HEADER.pack(253, len(body), 0, 0, self._seq, self.sysid, self.compid)
+            crc = mav2.x25crc(head[1:] + _SP_ID + body + _SP_CRC_EXTRA).crc
+            self._seq = (self._seq + 1) % 256
+            self.stats.messages_out += 1
+            return head + _SP_ID + body + _CRC.pack(crc)
         return self._pack(
             self._out.set_position_target_local_ned_encode(
                 _boot_ms(time_boot_ms),
@@ -369,6 +389,18 @@ class MavlinkCodec:
     def timesync(self, tc1: int, ts1: int) -> bytes:
         """TIMESYNC: a request is (0, our_ns); a reply is (our_ns, their ts1)."""
         return self._pack(self._out.timesync_encode(int(tc1), int(ts1)))
+
+
+# SET_POSITION_TARGET_LOCAL_NED framed without pymavlink's message objects (unsigned only):
+# the class's own struct (wire order: time_boot_ms, x..yaw_rate, type_mask, target system and
+# component, frame), MAVLink 2's header and CRC with the message's CRC extra (test: the same
+# bytes as pymavlink for every kind of setpoint)
+_SP_CLS = mav2.MAVLink_set_position_target_local_ned_message
+_SP_STRUCT = _SP_CLS.unpacker
+_SP_HEADER = struct.Struct("<BBBBBBB")  # magic, len, incompat, compat, seq, sysid, compid
+_SP_ID = struct.pack("<I", _SP_CLS.id)[:3]
+_SP_CRC_EXTRA = bytes([_SP_CLS.crc_extra])
+_CRC = struct.Struct("<H")
 
 
 def _boot_ms(t: int) -> int:

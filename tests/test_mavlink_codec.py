@@ -255,3 +255,44 @@ def test_non_finite_setpoints_are_refused_with_the_field_name(v: list[float]) ->
             assert "accel_enu_m_s2" in str(exc)
         else:
             raise AssertionError("non-finite accepted")
+
+
+def _pymavlink_setpoint(
+    seq: int, sysid: int, target: int, boot_ms: int, mask: int, p: Any, v: Any, a: Any
+) -> bytes:
+    out = mav2.MAVLink(None, srcSystem=sysid, srcComponent=191)
+    out.seq = seq
+    msg = out.set_position_target_local_ned_encode(boot_ms, target, 1, 1, mask, *p, *v, *a, 0, 0)
+    return bytes(msg.pack(out))
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    st.integers(0, 255),
+    st.integers(1, 255),
+    st.integers(0, 2**32 - 1),
+    st.lists(st.floats(-1e3, 1e3, width=32) | st.just(0.0), min_size=9, max_size=9),
+    st.sampled_from(["accel", "velocity", "position", "pos_vel"]),
+)
+def test_setpoints_framed_without_pymavlink_are_its_bytes(
+    sysid: int, target: int, boot_ms: int, xs: list[float], kind: str
+) -> None:
+    """The unsigned setpoint is framed by the codec itself (one per bearing frame): the bytes
+    pymavlink packs for the same message, seq and ids, for every kind of setpoint (zero
+    vectors and a zero boot time included)."""
+    c = MavlinkCodec(sysid=sysid, target_system=target)
+    c._seq = (boot_ms + sysid) % 256
+    seq = c.seq
+    p, v, a = xs[:3], xs[3:6], xs[6:]
+    zero = (0.0, 0.0, 0.0)
+    if kind == "accel":
+        got, mask, want = c.accel_setpoint(boot_ms, a), 3135, (zero, zero, enu_to_ned(a))
+    elif kind == "velocity":
+        got, mask, want = c.velocity_setpoint(boot_ms, v), 3527, (zero, enu_to_ned(v), zero)
+    elif kind == "position":
+        got, mask, want = c.position_setpoint(boot_ms, p), 3576, (enu_to_ned(p), zero, zero)
+    else:
+        got = c.position_setpoint(boot_ms, p, v)
+        mask, want = 3520, (enu_to_ned(p), enu_to_ned(v), zero)
+    assert got == _pymavlink_setpoint(seq, sysid, target, boot_ms, mask, *want)
+    assert c.seq == (seq + 1) % 256 and c.stats.messages_out == 1
