@@ -23,6 +23,7 @@ certificate must name the host of the URL (checked).
 from __future__ import annotations
 
 import argparse
+import asyncio
 import logging
 import os
 import ssl
@@ -325,19 +326,62 @@ def _cork(sock: Any, on: bool) -> bool:
     return True
 
 
+def publish_packets(batch: Sequence[tuple[str, bytes]]) -> bytes:
+    """The MQTT 3.1.1 QoS-0 PUBLISH packets of ``batch``, concatenated: what paho-mqtt builds
+    for each (fixed header 0x30, remaining length, topic, payload; no packet id at QoS 0).
+    ``ValueError`` for a topic paho would refuse (empty, a wildcard, over 65,535 bytes)."""
+    out = bytearray()
+    for topic, payload in batch:
+        t = topic.encode()
+        if not t or b"+" in t or b"#" in t or len(t) > 65535:
+            raise ValueError(f"cannot publish to {topic!r}")
+        n = 2 + len(t) + len(payload)
+        if n > 268_435_455:
+            raise ValueError("packet too large")
+        out.append(0x30)
+        while True:  # the remaining length, 7 bits per byte
+            b, n = n % 128, n // 128
+            out.append(b | 0x80 if n else b)
+            if not n:
+                break
+        out += len(t).to_bytes(2, "big")
+        out += t
+        out += payload
+    return bytes(out)
+
+
 async def publish_batch(client: Any, batch: Sequence[tuple[str, bytes]]) -> None:
-    """Publish QoS-0 ``(topic, payload)`` messages in order, in as few TCP segments as fit
-    (Linux TCP_CORK around the batch, released once the last one is written): one bearing
-    frame per vehicle per step went out as one segment each, every one a loopback delivery
-    and a broker wakeup. Only the last message waits for aiomqtt's publish confirmation (the
-    ones before it are queued with paho first, in order). ``aiomqtt.MqttError`` as
-    ``client.publish`` raises it."""
+    """Publish QoS-0 ``(topic, payload)`` messages in order, written to the socket together.
+
+    On an MQTT 3.1.1 connection the batch's packets (``publish_packets``) go to paho as one
+    outgoing packet: one ``send`` for the batch, in order with anything else paho sends, and
+    one write confirmation to wait for instead of paho's per-message work (a message object,
+    the packet, a publish callback building reason and properties objects). Otherwise each
+    message is published by paho in turn, inside Linux TCP_CORK, which is released once the
+    last is written (one bearing frame per vehicle per step went out as one segment each,
+    every one a loopback delivery and a broker wakeup). Both put the same bytes on the wire.
+    ``aiomqtt.MqttError`` as ``client.publish`` raises it."""
     if not batch:
         return
     import aiomqtt
     import paho.mqtt.client as paho_mqtt
 
     paho = client._client
+    if len(batch) > 1 and getattr(paho, "_protocol", None) == paho_mqtt.MQTTv311:
+        if paho._sock is None:
+            raise aiomqtt.MqttCodeError(paho_mqtt.MQTT_ERR_NO_CONN, "Could not publish message")
+        data = publish_packets(batch)
+        mid = paho._mid_generate()
+        info = paho_mqtt.MQTTMessageInfo(mid)
+        # paho writes it like a QoS-0 PUBLISH: confirmed (on_publish, mid) once all written
+        confirmation = asyncio.Event()
+        with client._pending_call(mid, confirmation, client._pending_publishes):
+            rc = paho._packet_queue(paho_mqtt.PUBLISH, data, mid, 0, info)
+            if rc != paho_mqtt.MQTT_ERR_SUCCESS:
+                raise aiomqtt.MqttCodeError(rc, "Could not publish message")
+            if not info.is_published():
+                await client._wait_for(confirmation.wait(), timeout=None)
+        return
     corked = len(batch) > 1 and _cork(paho.socket(), True)
     try:
         for topic, payload in batch[:-1]:
