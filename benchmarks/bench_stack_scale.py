@@ -364,6 +364,7 @@ def main() -> int:
     ap.add_argument("--broker", default="mosquitto", choices=["mosquitto", "embedded"])
     ap.add_argument("--append", action="store_true", help="add to the runs in the results file")
     ap.add_argument("--plot-only", action="store_true")
+    ap.add_argument("--label", default="", help="a note stored with each run (the code measured)")
     args = ap.parse_args()
     if args.plot_only:
         plot(json.loads(RESULTS.read_text()))
@@ -390,6 +391,8 @@ def main() -> int:
                 for mode in modes:
                     r = one_run(n, mode, args.duration, args.broker, Path(tmp))
                     r["when"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+                    if args.label:
+                        r["label"] = args.label
                     res["runs"].append(r)
                     print(
                         json.dumps(
