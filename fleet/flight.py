@@ -749,11 +749,9 @@ async def start_px4_fleet(
 def px4_companion_args(p: Any) -> list[str]:
     """How a companion reaches PX4 instance ``p``: it sends first to PX4's onboard port
     14580+N (PX4 then streams only to it; above instance 9 PX4's own remote port is the
-    shared 14549), locks onto sysid N+1, takes off and flies on the UTC fleet clock. It
-    leaves PX4's stream rates as they are (``--keep-streams``): with the companions' stream
-    requests paper10 on ten PX4s diverged in 2 of 2 boots (the EKF estimate metres off SIH's
-    truth), with PX4's own rates it converged (README "Flying real PX4"); until that is
-    understood the real-PX4 flights keep the rates every earlier PX4 measurement was made with."""
+    shared 14549), locks onto sysid N+1, takes off and flies on the UTC fleet clock. It asks
+    PX4 for only the telemetry it reads, as on a vehicle (``fleet run --keep-streams``: leave
+    PX4's ~340 messages a second)."""
     return [
         "--mavlink",
         f"udpout://127.0.0.1:{p.ports.onboard_local}",
@@ -762,7 +760,6 @@ def px4_companion_args(p: Any) -> list[str]:
         "--clock",
         "utc",
         "--takeoff",
-        "--keep-streams",
     ]
 
 

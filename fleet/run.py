@@ -175,6 +175,13 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
         "companion code, each with its own MAVLink port, MQTT session and record) to fly more "
         "vehicles on one computer; default 1, one companion process per vehicle as on vehicles",
     )
+    parser.add_argument(
+        "--keep-streams",
+        action="store_true",
+        help="the companions leave the autopilot's telemetry rates alone instead of asking for "
+        "only what they read (companion --keep-streams; PX4 streams ~340 messages a second on "
+        "its onboard link, the companion reads ~50)",
+    )
     parser.add_argument("--no-report", action="store_true", help="do not build the report")
     parser.add_argument(
         "--no-lab", action="store_true", help="report without the in-process lab comparison"
@@ -245,6 +252,7 @@ def run_command(args: argparse.Namespace) -> int:
             px4_boot_stagger_s=float(args.px4_boot_stagger),
             local_broker=str(args.local_broker),
             companions_per_process=int(args.companions_per_process),
+            keep_streams=bool(args.keep_streams),
         )
     )
 
@@ -334,6 +342,7 @@ async def _run_all(
     px4_boot_stagger_s: float = 0.0,
     local_broker: str = "auto",
     companions_per_process: int = 1,
+    keep_streams: bool = False,
 ) -> int:
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
@@ -388,6 +397,7 @@ async def _run_all(
                     timeouts,
                     shim_extra=sec.shim,
                     companion_extra_of=sec.companion,
+                    companion_extra=("--keep-streams",) if keep_streams else (),
                     companions_per_process=companions_per_process,
                     # our Mosquitto takes every client at once; the embedded amqtt broker and
                     # a broker we do not know get them one at a time

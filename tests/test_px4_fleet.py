@@ -135,6 +135,10 @@ def test_a_short_px4_formation_flies_to_convergence(px4_ci_run: tuple[Path, str,
         phases = [names[int(p)] for p in cols["phase"]]
         for want in ("takeoff", "form_up", "ready", "formation"):
             assert want in phases, (vid, sorted(set(phases)))
+        # asked PX4 for only the telemetry it reads, as on a vehicle, and PX4 accepted each
+        streams = meta["streams"]
+        assert streams["acked"] and set(streams["acked"]) == set(streams["asked_hz"]), streams
+        assert set(streams["acked"].values()) == {0}, streams  # MAV_RESULT_ACCEPTED
         # took off to the scenario's altitude: in `ready`, SIH's truth within 0.5 m of it
         ready = np.array([p == "ready" for p in phases])
         in_ready = (tt >= cols["t_s"][ready][0]) & (tt <= cols["t_s"][ready][-1])
