@@ -435,8 +435,12 @@ class InputKalman:
     varying bearing acceleration: the neighbour's own acceleration, disturbances and a
     hover-thrust error, which the known input cannot explain. ``w`` (density ``q`` [1/s³]) and
     ``w_β`` (density ``q_bias`` [1/s⁵]) are white; ``sigma`` [rad] is the measurement noise of a
-    bearing component. Without a distance (``distance_m=None``) the input is not used and the
-    filter is a constant-acceleration one. The bearing is renormalised and ġ, β kept in its
+    bearing component. With ``q_jerk > 0`` β has a rate of its own (a fourth state ``β̇``,
+    driven by white noise of density ``q_jerk`` [1/s⁷]; ``β̇ = w_β`` becomes ``β̇ = j + w_β``,
+    ``j̇ = w_j``): a neighbour whose acceleration keeps changing (a leader's wobble) is followed
+    with less lag at the same noise; ``q_jerk = 0`` is the three-state filter exactly. Without
+    a distance (``distance_m=None``) the input is not used and the filter is a
+    constant-acceleration (or constant-jerk) one. The bearing is renormalised and ġ, β kept in its
     tangent plane after each update; a gap longer than ``max_gap_s`` restarts the filter.
 
     Written in scalar arithmetic (one call per neighbour and frame is the hot path of the
@@ -453,6 +457,7 @@ class InputKalman:
         input_delay_s: float = 0.0,
         max_gap_s: float = 1.0,
         lead_s: float = 0.0,
+        q_jerk: float = 0.0,
     ) -> None:
         checks = (
             ("q", q, q > 0),
@@ -464,6 +469,7 @@ class InputKalman:
             ("input_delay_s", input_delay_s, input_delay_s >= 0),
             ("max_gap_s", max_gap_s, max_gap_s > 0),
             ("lead_s", lead_s, lead_s >= 0),
+            ("q_jerk", q_jerk, q_jerk >= 0),
         )
         bad = [
             f"{k}={v!r}"
@@ -473,8 +479,8 @@ class InputKalman:
         if bad:
             raise ConfigError(
                 "estimator",
-                "input_kalman needs q, sigma, max_gap_s, distance_m > 0 and q_bias, tau_s, "
-                f"drag_per_s, input_delay_s, lead_s >= 0 (all finite), got {', '.join(bad)}",
+                "input_kalman needs q, sigma, max_gap_s, distance_m > 0 and q_bias, q_jerk, "
+                f"tau_s, drag_per_s, input_delay_s, lead_s >= 0 (all finite), got {', '.join(bad)}",
             )
         self.q = float(q)
         self.q_bias = float(q_bias)
@@ -486,6 +492,7 @@ class InputKalman:
         self.input_delay_s = float(input_delay_s)
         self.max_gap_s = float(max_gap_s)
         self.lead_s = float(lead_s)
+        self.q_jerk = float(q_jerk)
         # (effective time, ax, ay, az), ascending; the first entry is in effect at self._t
         self._inputs: list[tuple[float, float, float, float]] = []
         self.reset()
@@ -494,7 +501,10 @@ class InputKalman:
         self._g = [0.0, 0.0, 0.0]
         self._r = [0.0, 0.0, 0.0]  # ġ
         self._b = [0.0, 0.0, 0.0]  # β
+        self._j = [0.0, 0.0, 0.0]  # β̇ (q_jerk > 0 only)
         self._p = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)  # p00, p01, p02, p11, p12, p22
+        # q_jerk > 0: the 4 × 4 covariance of (g, ġ, β, β̇), upper triangle row by row
+        self._p4: tuple[float, ...] = (0.0,) * 10
         self._a = (0.0, 0.0, 0.0)  # modelled achieved acceleration at self._t
         self._vu = [0.0, 0.0, 0.0]  # the velocity the commands explain, at self._t
         self._t: float | None = None
@@ -632,6 +642,10 @@ class InputKalman:
         h2 = 0.5 * lead * lead
         gp = [g[c] + lead * r[c] + h2 * b[c] - rho * (dp[c] - g[c] * gd) for c in range(3)]
         rp = [r[c] + lead * b[c] - rho * (dv[c] - g[c] * gv) for c in range(3)]
+        if self.q_jerk > 0:
+            j, h3 = self._j, lead * h2 / 3.0
+            gp = [gp[c] + h3 * j[c] for c in range(3)]
+            rp = [rp[c] + h2 * j[c] for c in range(3)]
         n = math.sqrt(gp[0] * gp[0] + gp[1] * gp[1] + gp[2] * gp[2]) or 1.0
         gp = [gp[0] / n, gp[1] / n, gp[2] / n]
         dr = gp[0] * rp[0] + gp[1] * rp[1] + gp[2] * rp[2]
@@ -651,7 +665,9 @@ class InputKalman:
             self._g = [gx / n, gy / n, gz / n]
             self._r = [0.0, 0.0, 0.0]
             self._b = [0.0, 0.0, 0.0]
+            self._j = [0.0, 0.0, 0.0]
             self._p = (self.r, 0.0, 0.0, 0.25, 0.0, 0.01)
+            self._p4 = (self.r, 0.0, 0.0, 0.0, 0.25, 0.0, 0.0, 0.01, 0.0, 0.01)
             self._a = self._command_at(t_s)  # the lag state is unknown: assume settled
             self._vu = [0.0, 0.0, 0.0]  # the rate state holds the velocity from here on
             self._input_effect(t_s, t_s)  # forget the commands before t_s
@@ -671,6 +687,10 @@ class InputKalman:
             ip = iv = [0.0, 0.0, 0.0]
         gp = [g0[c] + h * r0[c] + h2 * b0[c] - ip[c] for c in range(3)]
         rp = [r0[c] + h * b0[c] - iv[c] for c in range(3)]
+        if self.q_jerk > 0:
+            self._correct_jerk(h, (gx, gy, gz), gp, rp)
+            self._t = t_s
+            return True
         # covariance: F P Fᵀ + Q, F = [[1, h, h²/2], [0, 1, h], [0, 0, 1]]
         p00, p01, p02, p11, p12, p22 = self._p
         a0 = p00 + h * p01 + h2 * p02
@@ -716,6 +736,70 @@ class InputKalman:
         self._b = [bn[c] - gn[c] * db for c in range(3)]
         self._t = t_s
         return True
+
+    def _correct_jerk(
+        self, h: float, meas: tuple[float, float, float], gp: list[float], rp: list[float]
+    ) -> None:
+        """The update of the four-state filter (``q_jerk > 0``) over ``h``: ``gp``, ``rp`` are
+        the predicted bearing and rate without β̇'s part, which is added here."""
+        j0, b0 = self._j, self._b
+        h2 = 0.5 * h * h
+        h3 = h * h2 / 3.0
+        gp = [gp[c] + h3 * j0[c] for c in range(3)]
+        rp = [rp[c] + h2 * j0[c] for c in range(3)]
+        bp = [b0[c] + h * j0[c] for c in range(3)]
+        # covariance: F P Fᵀ + Q, F the constant-jerk chain [[1, h, h²/2, h³/6], …]
+        p00, p01, p02, p03, p11, p12, p13, p22, p23, p33 = self._p4
+        f = (h, h2, h3)  # F[i][i+1], F[i][i+2], F[i][i+3]
+        # A = F P (rows), then M = A Fᵀ; P symmetric
+        p = ((p00, p01, p02, p03), (p01, p11, p12, p13), (p02, p12, p22, p23), (p03, p13, p23, p33))
+        a = [
+            [p[0][k] + f[0] * p[1][k] + f[1] * p[2][k] + f[2] * p[3][k] for k in range(4)],
+            [p[1][k] + f[0] * p[2][k] + f[1] * p[3][k] for k in range(4)],
+            [p[2][k] + f[0] * p[3][k] for k in range(4)],
+            list(p[3]),
+        ]
+
+        def m(i: int, j: int) -> float:
+            row = a[i]
+            if j == 0:
+                return row[0] + f[0] * row[1] + f[1] * row[2] + f[2] * row[3]
+            if j == 1:
+                return row[1] + f[0] * row[2] + f[1] * row[3]
+            if j == 2:
+                return row[2] + f[0] * row[3]
+            return row[3]
+
+        mm = [[m(i, j) for j in range(4)] for i in range(4)]
+        # white noise q on ġ's derivative, q_bias on β's, q_jerk on β̇'s: Q_ij of noise entering
+        # the chain at state k is q h^(2k−i−j+1) / ((k−i)! (k−j)! (2k−i−j+1))
+        for k, dens in ((1, self.q), (2, self.q_bias), (3, self.q_jerk)):
+            if dens == 0.0:
+                continue
+            for i in range(k + 1):
+                for j in range(i, k + 1):
+                    e = 2 * k - i - j + 1
+                    v = dens * h**e / (_FACT[k - i] * _FACT[k - j] * e)
+                    mm[i][j] += v
+                    if j != i:
+                        mm[j][i] += v
+        s = mm[0][0] + self.r
+        kg = [mm[i][0] / s for i in range(4)]
+        self._p4 = tuple(mm[i][j] - kg[i] * mm[0][j] for i in range(4) for j in range(i, 4))
+        inn = [meas[c] - gp[c] for c in range(3)]
+        gn = [gp[c] + kg[0] * inn[c] for c in range(3)]
+        n = math.sqrt(gn[0] * gn[0] + gn[1] * gn[1] + gn[2] * gn[2]) or 1.0
+        gn = [gn[0] / n, gn[1] / n, gn[2] / n]
+        out = []
+        for x, kk in ((rp, kg[1]), (bp, kg[2]), (j0, kg[3])):
+            xn = [x[c] + kk * inn[c] for c in range(3)]
+            d = gn[0] * xn[0] + gn[1] * xn[1] + gn[2] * xn[2]
+            out.append([xn[c] - gn[c] * d for c in range(3)])
+        self._g = gn
+        self._r, self._b, self._j = out
+
+
+_FACT = (1.0, 1.0, 2.0, 6.0)
 
 
 class EstimatorFactory(Protocol):

@@ -43,6 +43,7 @@ BOUNDS: dict[str, tuple[float, float, str]] = {
     "k2": (1e-4, 3.0, "log"),
     "q": (1e-8, 10.0, "log"),
     "q_bias": (1e-7, 10.0, "log"),
+    "q_jerk": (1e-4, 1000.0, "log"),
     "sigma": (1e-4, 0.05, "log"),
     "lipschitz": (0.01, 100.0, "log"),
     "lead_s": (0.0, 0.6, "lin"),
@@ -83,10 +84,13 @@ class Param:
 
 def default_params(sc: Scenario, controller: str) -> list[str]:
     """The parameters ``fleet tune`` searches by default: every gain of ``controller`` and the
-    estimator's main parameters."""
+    estimator's main parameters (``input_kalman``'s ``q_jerk`` where the scenario has it on:
+    it is searched on a log scale, which cannot reach 0)."""
     names = ("k0", "k1", "k2") if controller == "sta" else ("k0", "k1")
     out = [f"controller.{controller}.{ax}.{k}" for ax in ("xy", "z") for k in names]
     out += [f"estimator.{p}" for p in ESTIMATOR_PARAMS.get(sc.estimator.kind, ())]
+    if float(getattr(sc.estimator, "q_jerk", 0.0)) > 0:  # the jerk state, where it is on
+        out.append("estimator.q_jerk")
     return out
 
 

@@ -416,6 +416,7 @@ class InputKalmanEstimator(Spec):
     input_delay_s: NonNeg = 0.0  # setpoints take effect this long after the frame's time [s]
     max_gap_s: Pos = 1.0  # a longer gap restarts the filter
     lead_s: NonNeg = 0.0  # report bearing and rate this far ahead (through the lag) [s]
+    q_jerk: NonNeg = 0.0  # rate of change of that acceleration (4th state) [1/s⁷]; 0: none
 
     @property
     def params(self) -> dict[str, float | None]:

@@ -485,3 +485,104 @@ def test_input_kalman_models_the_drag_of_the_velocity_it_commands() -> None:
     without = rate_rms(InputKalman(**kw), frames, cmds, exact, settle_s=1.0)
     assert with_drag < 0.1 * size, (with_drag, size)
     assert without > 3 * with_drag, (without, with_drag)
+
+
+def _wobble(t_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """A neighbour 2.1 m away wobbling by 0.042 m per axis at 2 rad/s (a leader's wobble in
+    paper10's flights) seen by a follower at rest: its bearing and exact rate."""
+    a, w = 0.042, 2.0
+    ph = (0.0, 0.3, 1.0)
+    p = np.array([2.0, 0.5, 0.3]) + a * np.array([math.sin(w * t_s + f) for f in ph])
+    v = a * w * np.array([math.cos(w * t_s + f) for f in ph])
+    d = float(np.linalg.norm(p))
+    g = p / d
+    return g, (v - g * float(g @ v)) / d
+
+
+def _wobble_error(est: InputKalman, noise_deg: float, seed: int) -> float:
+    rng = np.random.default_rng(seed)
+    errs = []
+    for t in np.arange(0.0, 20.0, 0.02):
+        g, rate = _wobble(float(t))
+        assert est.update(float(t), perturb(g, noise_deg, rng) if noise_deg else g)
+        if t > 5.0:
+            errs.append(float(np.linalg.norm(est.rate - rate)))
+    return rms(np.array(errs))
+
+
+def test_input_kalman_jerk_state_follows_a_wobbling_neighbour_with_less_noise() -> None:
+    """A neighbour whose acceleration keeps turning (a 2 rad/s wobble), 0.2° at 50 Hz: the
+    four-state filter (q_jerk) follows it with less lag than the three-state one at a q_bias
+    of the same bandwidth and with less noise (measured rms rate error noiseless 0.0013 vs
+    0.0015, noisy 0.031 vs 0.036 1/s); q_jerk = 0 is the three-state filter exactly."""
+    d = float(np.linalg.norm([2.0, 0.5, 0.3]))
+
+    def three() -> InputKalman:
+        return InputKalman(q=0.001, q_bias=1.0, distance_m=d)
+
+    def four() -> InputKalman:
+        return InputKalman(q=0.001, q_bias=0.03, q_jerk=4.0, distance_m=d)
+
+    lag3, lag4 = _wobble_error(three(), 0.0, 0), _wobble_error(four(), 0.0, 0)
+    noisy3 = float(np.mean([_wobble_error(three(), 0.2, s) for s in range(3)]))
+    noisy4 = float(np.mean([_wobble_error(four(), 0.2, s) for s in range(3)]))
+    assert lag4 < lag3, (lag4, lag3)
+    assert noisy4 < 0.88 * noisy3, (noisy4, noisy3)
+    zero = InputKalman(q=0.001, q_bias=1.0, q_jerk=0.0, distance_m=d)
+    assert _wobble_error(zero, 0.2, 1) == _wobble_error(three(), 0.2, 1)
+
+
+def test_input_kalman_jerk_state_matches_a_matrix_kalman_filter() -> None:
+    """The four-state filter's scalar update against the textbook matrix form (F P Fᵀ + Q with
+    Q from the continuous white-noise densities, the tangent projections as the filter does
+    them), with a known input through a lag and irregular frames: the same estimates to 1e-9."""
+    q, qb, qj, r, tau, d = 0.002, 0.1, 5.0, 0.0035**2, 0.2, 2.0
+    ik = InputKalman(q=q, q_bias=qb, q_jerk=qj, tau_s=tau, distance_m=d)
+    # the reference: the same input model, borrowed from a three-state twin fed the same
+    twin = InputKalman(q=q, q_bias=qb, tau_s=tau, distance_m=d)
+    rng = np.random.default_rng(4)
+    times = np.cumsum(rng.uniform(0.01, 0.04, 120))
+    x = np.zeros((3, 4))
+    p = np.zeros((4, 4))
+    t_prev = None
+    for k, t in enumerate(times):
+        u = np.array([0.5 * math.sin(0.7 * t), 0.2, -0.1 * k % 3])
+        for est in (ik, twin):
+            assert est.known_input(float(t) - 0.005, u)
+        g = perturb(signal(float(t))[0], 0.2, rng)
+        if t_prev is None:
+            x[:, 0] = g / np.linalg.norm(g)
+            p = np.diag([r, 0.25, 0.01, 0.01])
+            ik.update(float(t), g)
+            twin.update(float(t), g)
+            t_prev = t
+            continue
+        h = float(t - t_prev)
+        dp, dv = twin._input_effect(twin._t, float(t))  # the own motion over the interval
+        twin._t = float(t)
+        g0 = x[:, 0]
+        dp, dv = np.array(dp), np.array(dv)
+        f = np.array(
+            [[1, h, h * h / 2, h**3 / 6], [0, 1, h, h * h / 2], [0, 0, 1, h], [0, 0, 0, 1]]
+        )
+        qm = np.zeros((4, 4))
+        for m_, dens in ((1, q), (2, qb), (3, qj)):
+            for i in range(m_ + 1):
+                for j in range(m_ + 1):
+                    e = 2 * m_ - i - j + 1
+                    qm[i, j] += dens * h**e / (math.factorial(m_ - i) * math.factorial(m_ - j) * e)
+        xp = x @ f.T
+        xp[:, 0] -= (dp - g0 * (g0 @ dp)) / d
+        xp[:, 1] -= (dv - g0 * (g0 @ dv)) / d
+        pp = f @ p @ f.T + qm
+        gain = pp[:, 0] / (pp[0, 0] + r)
+        p = pp - np.outer(gain, pp[0, :])
+        x = xp + np.outer(g - xp[:, 0], gain)
+        x[:, 0] /= np.linalg.norm(x[:, 0])
+        for c in (1, 2, 3):
+            x[:, c] -= x[:, 0] * (x[:, 0] @ x[:, c])
+        assert ik.update(float(t), g)
+        t_prev = t
+        np.testing.assert_allclose(ik.bearing, x[:, 0], atol=1e-9)
+        np.testing.assert_allclose(ik.rate, x[:, 1], atol=1e-9)
+        np.testing.assert_allclose(ik.accel, x[:, 2], atol=1e-9)
