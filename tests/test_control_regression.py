@@ -14,17 +14,18 @@ from tests.helpers import ROOT
 CAMERA = ROOT / "configs" / "paper10-camera.yaml"
 NOISELESS = ["sensors.noise_deg=0"]
 
-# measured median 0.0079-0.0081, max 0.0124-0.0143 on seeds 1-3 (benchmarks/results/control.json,
-# the lab's leaders on PX4's position loop as the companion flies them); the bounds leave ~10 %
-# (a regression of the estimator or the gains shows well beyond it)
-FULL_MEDIAN_MAX, FULL_MAX_MAX = 0.0089, 0.0158
-SHORT_MEDIAN_MAX, SHORT_MAX_MAX = 0.0087, 0.0119
+# measured median 0.0060 / 0.0060 / 0.0060 (0.00597-0.00600), max 0.0112-0.0130 on seeds 1-3
+# (benchmarks/results/control.json); the full run's bounds are issue 10's goal itself (median
+# <= 0.0060, max <= 0.020 on each seed), which the recommended set meets by 0.1 %: a change that
+# loses it fails here. The short run's bounds leave ~10 %.
+FULL_MEDIAN_MAX, FULL_MAX_MAX = 0.0060, 0.020
+SHORT_MEDIAN_MAX, SHORT_MAX_MAX = 0.0066, 0.0109
 
 
 def test_paper10_camera_short() -> None:
     """30 s, seed 1 (window [15, 30] s): the recommended set holds the formation under noise,
-    lag and the disturbance suite, with its separation (measured median 0.0079, max 0.0108,
-    0.735 m)."""
+    lag and the disturbance suite, with its separation (measured median 0.0060, max 0.0099,
+    0.672 m)."""
     s = simulate(load_scenario(CAMERA, ["duration_s=30", "metric_window_s=[15,30]"])).summary
     assert not s.failed, s.verdict()
     assert s.table_ii["median"] < SHORT_MEDIAN_MAX, s.table_ii
