@@ -165,6 +165,9 @@ def summarise(out: Path) -> dict[str, Any]:
         "stream_gap_max_s": stream_gaps(out)[0] if sta else None,
         "stream_stalled_s": stream_gaps(out)[1] if sta else None,
         "failed": s.get("failed", {}).get("sta"),
+        # bearing frames refused as too old on arrival, and the accepted frames' age (utc)
+        "rejected": s.get("stack", {}).get("sta", {}).get("rejected"),
+        "frame_age_ms": s.get("stack", {}).get("sta", {}).get("frame_age_ms"),
     }
 
 
