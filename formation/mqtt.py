@@ -367,7 +367,7 @@ async def publish_batch(client: Any, batch: Sequence[tuple[str, bytes]]) -> None
     import paho.mqtt.client as paho_mqtt
 
     paho = client._client
-    if len(batch) > 1 and getattr(paho, "_protocol", None) == paho_mqtt.MQTTv311:
+    if len(batch) > 1 and _packets_supported(client, paho, paho_mqtt):
         if paho._sock is None:
             raise aiomqtt.MqttCodeError(paho_mqtt.MQTT_ERR_NO_CONN, "Could not publish message")
         data = publish_packets(batch)
@@ -393,6 +393,17 @@ async def publish_batch(client: Any, batch: Sequence[tuple[str, bytes]]) -> None
     finally:
         if corked:
             _cork(paho.socket(), False)
+
+
+def _packets_supported(client: Any, paho: Any, paho_mqtt: Any) -> bool:
+    """The batch-as-one-packet path needs MQTT 3.1.1 and the aiomqtt 2.x / paho 2.x
+    internals it uses; with other versions ``publish_batch`` takes the per-message path."""
+    return (
+        getattr(paho, "_protocol", None) == paho_mqtt.MQTTv311
+        and all(hasattr(paho, a) for a in ("_sock", "_mid_generate", "_packet_queue"))
+        and all(hasattr(client, a) for a in ("_pending_call", "_pending_publishes", "_wait_for"))
+        and hasattr(paho_mqtt, "MQTTMessageInfo")
+    )
 
 
 def direct_messages(

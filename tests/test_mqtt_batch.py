@@ -11,7 +11,7 @@ import aiomqtt
 import paho.mqtt.client as paho_mqtt
 import pytest
 
-from formation.mqtt import no_delay, publish_batch, publish_packets
+from formation.mqtt import _packets_supported, no_delay, publish_batch, publish_packets
 
 pytestmark = pytest.mark.integration
 
@@ -25,6 +25,8 @@ async def test_a_batch_arrives_whole_in_order_and_leaves_the_socket_uncorked(
         aiomqtt.Client(host, port, identifier="batch-pub") as pub,
     ):
         no_delay(pub)
+        # the pinned aiomqtt / paho have what the one-packet path uses (else it falls back)
+        assert _packets_supported(pub, pub._client, paho_mqtt)
         await sub.subscribe("batch/#")
         batch = [(f"batch/{i % 3}", f"m{i}".encode()) for i in range(10)]
         await publish_batch(pub, batch)
