@@ -451,6 +451,7 @@ class Flight:
     px4_dir: Path | None = None  # fly real PX4 SITL+SIH instances from this build (else shim)
     hold_before_start_s: float = 0.0  # every vehicle holds its initial position this long first
     px4_boot_stagger_s: float = 0.0  # boot the PX4 instances this far apart (the fleet clock test)
+    start_at_s: float | None = None  # the earliest t0 on the sim clock (lockstep: reproducible)
 
 
 @dataclass(frozen=True)
@@ -492,7 +493,12 @@ async def fly_once(
     paths.logs.mkdir(parents=True, exist_ok=True)
     wall0 = time.monotonic()
     core = LaunchCore(
-        sc, duration_s, timeouts, now_s=wall0, hold_before_start_s=flight.hold_before_start_s
+        sc,
+        duration_s,
+        timeouts,
+        now_s=wall0,
+        hold_before_start_s=flight.hold_before_start_s,
+        start_at_s=flight.start_at_s,
     )
     sup = Supervisor()
     problems: list[str] = []
@@ -560,6 +566,8 @@ async def fly_once(
                 else:
                     base = base_port
                 shim_args = [*options.shim_extra, "--base-port", str(base)]
+                if lockstep and flight.start_at_s is not None:  # disturbances on flight time
+                    shim_args += ["--flight-epoch", f"{flight.start_at_s:g}"]
                 links = {v: ["--mavlink", f"udpin://127.0.0.1:{base + v - 1}"] for v in sc.ids}
                 what = f"MAVLink base port {base}"
             else:

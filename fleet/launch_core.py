@@ -4,9 +4,11 @@ clock or touches a socket. ``fleet.flight.fly_once`` is the asyncio shell around
 
 Stages: ``WAIT_READY`` (every companion's retained status says phase ``ready``, within
 ``Timeouts.ready_s``) → ``FLYING`` (``start`` with ``t0_s`` = latest shim sim time +
-``START_DELAY_S``; progress every ``PROGRESS_EVERY_SIM_S`` of sim time; ends at ``t0 + duration``,
-on a refused or unacknowledged start, a stalled shim, an interrupt or a failure) → ``HOLDING``
-(``hold`` until every vehicle acknowledged, or ``Timeouts.hold_s``) → ``DONE`` (``Finish``).
+``START_DELAY_S``, or ``start_at_s`` if that is later: lockstep flights start at a fixed sim
+time so that a rerun is bit-identical; progress every ``PROGRESS_EVERY_SIM_S`` of sim time; ends
+at ``t0 + duration``, on a refused or unacknowledged start, a stalled shim, an interrupt or a
+failure) → ``HOLDING`` (``hold`` until every vehicle acknowledged, or ``Timeouts.hold_s``) →
+``DONE`` (``Finish``).
 """
 
 from __future__ import annotations
@@ -24,6 +26,10 @@ from fleet.metrics import e_m_series
 from formation.scenario import Scenario
 
 START_DELAY_S = 1.0  # t0 = latest shim sim time + this
+# lockstep's default earliest t0 [sim s]: ten paper10 companions are ready at 4-7 s of sim time
+# through Mosquitto; started one at a time (the embedded broker) each process adds ~2 s
+LOCKSTEP_START_AT_S = 10.0
+STAGGER_START_S = 2.0
 PROGRESS_EVERY_SIM_S = 5.0
 
 
@@ -101,8 +107,12 @@ class LaunchCore:
         now_s: float = 0.0,
         start_delay_s: float = START_DELAY_S,
         hold_before_start_s: float = 0.0,
+        start_at_s: float | None = None,
     ) -> None:
         self.sc = sc
+        # the earliest t0 on the sim clock (lockstep): a fixed t0 makes a rerun of the flight
+        # bit-identical, whichever sim time the fleet happened to be ready at
+        self.start_at_s = start_at_s
         self.hold_before_start_s = hold_before_start_s  # sim time every vehicle holds in ready
         self._all_ready_sim: float | None = None
         self.prefix = f"swarm/{sc.fleet}/"
@@ -306,7 +316,9 @@ class LaunchCore:
                 and self.shim_t_s - self._all_ready_sim >= self.hold_before_start_s
             )
             if ready and held and self.shim_t_s is not None:
-                self.t0_s = round(self.shim_t_s + self.start_delay_s, 3)
+                soonest = round(self.shim_t_s + self.start_delay_s, 3)
+                at = self.start_at_s
+                self.t0_s = soonest if at is None else max(at, soonest)
                 pub = self._command("start", now_s, t0_s=self.t0_s)
                 self._start_cmd = pub.payload["cmd_id"]
                 self._enter(Stage.FLYING, now_s)
@@ -317,6 +329,14 @@ class LaunchCore:
                         f"{self.shim_t_s:.2f} s: start, t0 = {self.t0_s:.2f} s"
                     )
                 )
+                if at is not None and soonest > at:
+                    out.append(
+                        Say(
+                            f"t0 is later than the start at {at:g} s asked for (the fleet was "
+                            "ready late): a rerun may start elsewhere and differ in the last "
+                            "digits; raise --start-at for bit-identical reruns"
+                        )
+                    )
                 out.append(pub)
                 return out
             if now_s - self._stage_since > self.timeouts.ready_s:

@@ -75,6 +75,7 @@ class StackRun:
     window_s: tuple[float, float] | None  # the metric window flown (None: not reached)
     floor: FloatArray | None = None  # e_m the leaders' true geometry allows (T,)
     autopilot: str = "sitl-shim"  # who flew the vehicles: sitl-shim or px4-sih
+    flight_epoch_s: float = 0.0  # the sim time the shim's disturbances took as flight time 0
 
 
 def _load_npz(path: Path) -> dict[str, Any]:
@@ -261,7 +262,11 @@ def load_stack_run(
     diag["hold"] = hold_before_start(truth, records, sc, t0)
     meta = _meta(truth, tp) if "meta_json" in truth else {}
     autopilot = "px4-sih" if meta.get("external") == "px4-sih" else "sitl-shim"
-    return StackRun(controller, t0, t_f, pos, u, em, summ, diag, status, window, floor, autopilot)
+    epoch = meta.get("flight_epoch_s", 0.0)  # records before it: the sim clock itself
+    epoch = float(epoch) if isinstance(epoch, int | float) and math.isfinite(epoch) else 0.0
+    return StackRun(
+        controller, t0, t_f, pos, u, em, summ, diag, status, window, floor, autopilot, epoch
+    )
 
 
 def _commands_from_records(
@@ -534,10 +539,12 @@ def _run_duration(d: Path) -> float | None:
 
 def _as_flown(sc: Scenario, r: StackRun) -> Scenario:
     """The scenario with the flown duration and metric window, so the lab flies the same span
-    and its metrics cover the same window, and with its disturbances on the shim's clock: the
-    shim evaluates them at its own time (formation time + t0), so a step at ``t0_s`` came at
-    formation time ``t0_s − t0`` and a sinusoid with its phase advanced by ``2π f t0``
-    (``random`` kinds cannot be shifted and are flown as they are)."""
+    and its metrics cover the same window, and with its disturbances as the shim applied them:
+    on flight time from its ``--flight-epoch`` (``fleet run`` in lockstep passes its fixed t0),
+    so when t0 came later than that epoch (a fleet ready late, a realtime run: epoch 0), a step
+    at ``t0_s`` came at formation time ``t0_s − (t0 − epoch)`` and a sinusoid with its phase
+    advanced by ``2π f (t0 − epoch)`` (``random`` kinds cannot be shifted and are flown as
+    they are)."""
     flown = float(r.diagnostics.get("flown_s") or sc.duration_s)
     duration = sc.duration_s if flown >= sc.duration_s - 0.5 else max(flown, 1e-3)
     w0, w1 = r.window_s or sc.metric_window_s
@@ -545,16 +552,17 @@ def _as_flown(sc: Scenario, r: StackRun) -> Scenario:
     update: dict[str, Any] = {}
     if duration != sc.duration_s or window != tuple(sc.metric_window_s):
         update = {"duration_s": duration, "metric_window_s": window}
-    if sc.disturbances and r.t0_s:
+    lead = r.t0_s - r.flight_epoch_s
+    if sc.disturbances and lead:
         update["disturbances"] = {
-            k: [on_shim_clock(d, r.t0_s) for d in specs] for k, specs in sc.disturbances.items()
+            k: [on_shim_clock(d, lead) for d in specs] for k, specs in sc.disturbances.items()
         }
     return sc.model_copy(update=update) if update else sc
 
 
 def on_shim_clock(spec: Any, t0_s: float) -> Any:
-    """A disturbance spec as a function of formation time when the shim applies it at its own
-    time, formation time + ``t0_s``."""
+    """A disturbance spec as a function of formation time when the shim applies it at
+    formation time + ``t0_s``."""
     if isinstance(spec, StepDisturbance | GustDisturbance):
         return spec.model_copy(update={"t0_s": spec.t0_s - t0_s})
     if isinstance(spec, SinusoidDisturbance):

@@ -42,7 +42,7 @@ from fleet.flight import (
     fly_once,
     write_effective_scenario,
 )
-from fleet.launch_core import Timeouts
+from fleet.launch_core import LOCKSTEP_START_AT_S, STAGGER_START_S, Timeouts
 from fleet.procs import describe_exit
 from formation.errors import ConfigError
 from formation.mqtt import broker_spec
@@ -159,6 +159,17 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
         "before the start (default 0)",
     )
     parser.add_argument(
+        "--start-at",
+        type=float,
+        default=None,
+        metavar="S",
+        help="lockstep: the formation starts at sim time S, or as soon as the fleet is ready "
+        "if that is later (default 10 s, plus 2 s per companion process started one at a time "
+        "on the embedded broker: ten companions are ready at 4-7 s through Mosquitto, 17-22 s "
+        "through the embedded broker). A fixed start makes a rerun bit-identical; a start that "
+        "follows readiness (0) shifts every time stamp and changes the last digits",
+    )
+    parser.add_argument(
         "--px4-boot-stagger",
         type=float,
         default=0.0,
@@ -221,6 +232,15 @@ def run_command(args: argparse.Namespace) -> int:
         )
     if args.lockstep is None:
         args.lockstep = True
+    start_at: float | None = None
+    if args.start_at is not None:
+        if not args.lockstep:
+            raise ConfigError(
+                "--start-at", "only in lockstep: in real time the start follows readiness"
+            )
+        if not (args.start_at >= 0 and math.isfinite(args.start_at)):
+            raise ConfigError("--start-at", f"must be a sim time >= 0 s, got {args.start_at!r}")
+        start_at = float(args.start_at)
     sc = load_scenario(args.scenario, args.overrides, conditions=args.conditions)
     duration = float(args.duration) if args.duration is not None else sc.duration_s
     if not duration > 0 or not math.isfinite(duration):
@@ -250,6 +270,7 @@ def run_command(args: argparse.Namespace) -> int:
             security=security,
             hold_before_start_s=float(args.hold_before_start),
             px4_boot_stagger_s=float(args.px4_boot_stagger),
+            start_at_s=start_at,
             local_broker=str(args.local_broker),
             companions_per_process=int(args.companions_per_process),
             keep_streams=bool(args.keep_streams),
@@ -340,6 +361,7 @@ async def _run_all(
     security: Security | None = None,
     hold_before_start_s: float = 0.0,
     px4_boot_stagger_s: float = 0.0,
+    start_at_s: float | None = None,
     local_broker: str = "auto",
     companions_per_process: int = 1,
     keep_streams: bool = False,
@@ -369,6 +391,12 @@ async def _run_all(
                 f"at {addr.url} (pid {embedded.proc.pid})",
                 file=sys.stderr,
             )
+        # our Mosquitto takes every client at once; the embedded amqtt broker and a broker we
+        # do not know get them one at a time
+        stagger = embedded is None or embedded.kind != "mosquitto"
+        if lockstep and start_at_s is None:
+            procs = -(-sc.n // companions_per_process)
+            start_at_s = LOCKSTEP_START_AT_S + (STAGGER_START_S * procs if stagger else 0.0)
         for kind in kinds:
             if stop.is_set():
                 print(f"fleet: {kind.upper()} not flown (interrupted)", file=sys.stderr)
@@ -392,6 +420,7 @@ async def _run_all(
                     px4_dir,
                     hold_before_start_s,
                     px4_boot_stagger_s,
+                    start_at_s,
                 ),
                 FlightOptions(
                     timeouts,
@@ -399,9 +428,7 @@ async def _run_all(
                     companion_extra_of=sec.companion,
                     companion_extra=("--keep-streams",) if keep_streams else (),
                     companions_per_process=companions_per_process,
-                    # our Mosquitto takes every client at once; the embedded amqtt broker and
-                    # a broker we do not know get them one at a time
-                    stagger=embedded is None or embedded.kind != "mosquitto",
+                    stagger=stagger,
                 ),
                 stop_event=stop,
             )

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import logging
+import math
 import signal
 import sys
 from collections.abc import Sequence
@@ -125,6 +126,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="stop after S seconds of sim time (default: run until interrupted)",
     )
     p.add_argument(
+        "--flight-epoch",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="the sim time of the formation's start: the scenario's disturbance times "
+        "(a step's or gust's t0_s, a sinusoid's phase) count from it, as in fleet lab "
+        "(default 0; fleet run in lockstep passes its t0)",
+    )
+    p.add_argument(
         "--clock",
         choices=("sim", "utc"),
         default="sim",
@@ -240,6 +250,8 @@ def options_from_args(args: argparse.Namespace, world: Scenario) -> ShimOptions:
     broker.ssl_context()  # a bad certificate file is a usage error, now
     keys = signing_keys(args.mavlink_key, world) if args.mavlink_key is not None else None
     part = None if args.vehicles is None else parse_vehicles(args.vehicles, world.ids)
+    if not (args.flight_epoch >= 0 and math.isfinite(args.flight_epoch)):
+        raise ConfigError("--flight-epoch", f"must be a sim time >= 0 s, got {args.flight_epoch!r}")
     if not args.truth_max_age > 0:
         raise ConfigError("--truth-max-age", f"must be > 0, got {args.truth_max_age!r}")
     # lockstep and the clock are checked by Shim (sitl_shim.server._check_partition)
@@ -259,6 +271,7 @@ def options_from_args(args: argparse.Namespace, world: Scenario) -> ShimOptions:
         record_path=record,
         base_port=int(args.base_port),
         duration_s=args.duration,
+        flight_epoch_s=float(args.flight_epoch),
         clock=str(args.clock),
         host=args.bind,
         follow_peer=bool(args.follow_peer),

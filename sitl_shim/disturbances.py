@@ -1,9 +1,10 @@
 """Disturbance library: additive accelerations on a vehicle (the paper's Δ_i), pure.
 
-One contract (``Disturbance``): ``accel(t_s, pos_m) -> ndarray(3)`` [m/s²; ENU] at sim time
-``t_s`` and position ``pos_m`` [m; ENU]. Every kind is bounded and Lipschitz in time (the paper's
-Assumption 1) except ``step``, which is bounded and piecewise constant (a deliberate violation
-for robustness tests). Random kinds are seeded and reproducible.
+One contract (``Disturbance``): ``accel(t_s, pos_m) -> ndarray(3)`` [m/s²; ENU] at flight time
+``t_s`` (0 at the formation's start; the shim shifts its sim clock by ``--flight-epoch``) and
+position ``pos_m`` [m; ENU]. Every kind is bounded and Lipschitz in time (the paper's Assumption 1)
+except ``step``, which is bounded and piecewise constant (a deliberate violation for robustness
+tests). Random kinds are seeded and reproducible.
 
 Scenario form (validated by ``formation.schema``; built by ``disturbance_from_spec``), one list
 per agent id, ``all`` or ``followers``::
@@ -127,6 +128,19 @@ class BandLimitedRandom:
 
 
 @dataclass(frozen=True)
+class Shifted:
+    """``part`` on flight time: ``accel(t)`` is ``part.accel(t − epoch_s)``, so that a scenario's
+    ``t0_s: 40`` comes 40 s after the formation's start on a sim clock that also ran the
+    take-off and the hold (the lab's time is flight time from 0)."""
+
+    part: Disturbance
+    epoch_s: float
+
+    def accel(self, t_s: float, pos_m: FloatArray) -> FloatArray:
+        return self.part.accel(t_s - self.epoch_s, pos_m)
+
+
+@dataclass(frozen=True)
 class Sum:
     parts: tuple[Disturbance, ...]
 
@@ -156,13 +170,15 @@ def disturbance_from_spec(spec: DisturbanceSpec, seed: int = 0) -> Disturbance:
     raise TypeError(f"not a disturbance spec: {spec!r}")
 
 
-def disturbances_for(sc: Scenario, agent_id: int) -> Disturbance | None:
+def disturbances_for(sc: Scenario, agent_id: int, epoch_s: float = 0.0) -> Disturbance | None:
     """The summed disturbance of one agent (the scenario's ``all``, ``followers`` for a
     follower, and its own id's list), or None. A ``random`` kind without its own seed is
-    seeded from the scenario seed and the agent id."""
+    seeded from the scenario seed and the agent id. The scenario's times are flight times:
+    ``epoch_s`` is the time of the formation's start on the clock ``accel`` is called with."""
     parts = [
         disturbance_from_spec(d, sc.seed * 1000 + agent_id) for d in sc.disturbance_specs(agent_id)
     ]
     if not parts:
         return None
-    return parts[0] if len(parts) == 1 else Sum(tuple(parts))
+    d: Disturbance = parts[0] if len(parts) == 1 else Sum(tuple(parts))
+    return d if epoch_s == 0.0 else Shifted(d, float(epoch_s))

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import json
 import logging
 import time
@@ -74,8 +75,11 @@ class VehicleLike(Protocol):
 VehicleFactory = Callable[[Scenario, Agent], VehicleLike]
 
 
-def default_vehicle_factory(world: Scenario, agent: Agent) -> VehicleLike:
-    """Build ``sitl_shim.vehicle.Vehicle`` for one agent of the world."""
+def default_vehicle_factory(
+    world: Scenario, agent: Agent, flight_epoch_s: float = 0.0
+) -> VehicleLike:
+    """Build ``sitl_shim.vehicle.Vehicle`` for one agent of the world; its disturbances run on
+    flight time, 0 at sim time ``flight_epoch_s``."""
     from sitl_shim.estimate import EstimateErrorParams
     from sitl_shim.px4_sih import Px4SihParams
     from sitl_shim.quadrotor import QuadrotorParams
@@ -84,7 +88,7 @@ def default_vehicle_factory(world: Scenario, agent: Agent) -> VehicleLike:
     kwargs: dict[str, Any] = {
         "airborne": world.airborne,
         "dynamics": world.dynamics.kind,
-        "disturbance": disturbances_for(world, agent.id),
+        "disturbance": disturbances_for(world, agent.id, flight_epoch_s),
         "seed": (world.seed,),
         "boot_offset_s": world.autopilot_clocks.offsets(world.ids, world.seed)[agent.id],
     }
@@ -120,6 +124,9 @@ class ShimOptions:
     host: str = "127.0.0.1"  # bind address of the vehicles' ports (and their first peer)
     follow_peer: bool = False  # stream to the last valid sender, as PX4's UDP link does
     duration_s: float | None = None  # sim time; None: until stopped
+    # the sim time of the formation's start: the scenario's disturbance times are flight times
+    # (``fleet run`` in lockstep passes its fixed t0; 0: the sim clock itself)
+    flight_epoch_s: float = 0.0
     clock: str = "sim"  # the fleet clock of bearing frames and shim/status: "sim" or "utc"
     # (the system's UTC clock at each frame; realtime only)
     status_hz: float = 2.0  # sim time
@@ -272,7 +279,9 @@ class Shim:
             timeout_s=o.lockstep_timeout_s,
             wall0_s=time.monotonic(),
         )
-        factory = vehicle_factory or default_vehicle_factory
+        factory = vehicle_factory or functools.partial(
+            default_vehicle_factory, flight_epoch_s=o.flight_epoch_s
+        )
         p = self.partition
         self.agents = [a for a in world.agents if p is None or p.owns(a.id)]
         self.ids = tuple(a.id for a in self.agents)
@@ -323,6 +332,7 @@ class Shim:
             "spawn": w.spawn,
             "seed": w.seed,
             "lockstep": o.lockstep,
+            "flight_epoch_s": o.flight_epoch_s,  # the disturbances' flight time 0 [sim s]
             "speed": o.speed,
             "clock": o.clock,
             "estimate_noise": w.estimate_noise.kind,

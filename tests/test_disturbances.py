@@ -201,3 +201,21 @@ def test_spec_errors_name_field_and_value(spec: str, field: str, shown: str) -> 
     err = scenario_error([f"disturbances.followers=[{spec}]"])
     assert err.field == f"--set disturbances.{field}", str(err)
     assert shown in str(err), str(err)
+
+
+def test_flight_epoch_shifts_every_kind_onto_flight_time() -> None:
+    """The scenario's times are flight times: with the formation starting at sim time 10 s, a
+    step at t0_s 5 acts from sim 15 s, a sinusoid has the phase the lab gives it at flight 0."""
+    spec = (
+        "{followers: [{kind: step, t0_s: 5, accel: [1, 0, 0]},"
+        " {kind: sinusoid, amplitude: [0, 0.5, 0], freq_hz: 0.2}]}"
+    )
+    sc = load_scenario(SMALL5, [f"disturbances={spec}"])
+    lab, stack = disturbances_for(sc, 3), disturbances_for(sc, 3, epoch_s=10.0)
+    assert lab is not None and stack is not None
+    for flight_t in (0.0, 4.9, 5.0, 7.3, 41.0):
+        want = lab.accel(flight_t, POS)  # (10 + t) - 10 may differ from t in the last bit
+        np.testing.assert_allclose(stack.accel(10.0 + flight_t, POS), want, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(stack.accel(14.9, POS)[0], 0.0)  # before flight t 5: no step
+    assert stack.accel(15.0, POS)[0] == 1.0
+    assert disturbances_for(sc, 1, epoch_s=10.0) is None  # leaders: none, shifted or not

@@ -11,6 +11,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -74,6 +75,39 @@ def test_small5_both_controllers_through_the_stack(tmp_path: Path) -> None:
         for vid in (1, 2, 3, 4, 5):
             assert (out / k / f"companion-{vid}.npz").exists()
     print(f"small5 both: {wall:.1f} s wall; median rel diff {s['median_rel_diff']}")
+
+
+@pytest.mark.integration
+def test_a_lockstep_rerun_is_bit_identical(tmp_path: Path) -> None:
+    """Lockstep is for reproducible numbers: the same command flown twice gives the same flight
+    to the last bit from the fixed start on (ground truth and every companion's record). Before
+    the fixed start, t0 followed the sim time the fleet happened to be ready at (5.0 / 7.5 s in
+    two runs), which shifted every time stamp's rounding and moved e_m's minimum by 3 %."""
+    runs = []
+    for name in ("a", "b"):
+        out = tmp_path / name
+        args = ["run", "configs/paper10.yaml", "--controller", "sta", "--duration", "8"]
+        r = _fleet([*args, "--start-at", "15", "--no-report", "--out", str(out)], timeout_s=240)
+        assert r.returncode == 0, r.stderr[-3000:]
+        run = json.loads((out / "sta" / "run.json").read_text())
+        assert run["t0_s"] == 15.0, run  # ready well before 15 s of sim time
+        runs.append(out / "sta")
+    ta, tb = (np.load(d / "truth.npz") for d in runs)
+    meta = json.loads(str(ta["meta_json"]))
+    assert meta["flight_epoch_s"] == 15.0  # the disturbances' time base is the same t0
+    # the flight, t0 to t0 + 8 s (the hold after it ends on the wall clock)
+    a_rows, b_rows = ((t["t_s"] >= 15.0) & (t["t_s"] <= 23.0) for t in (ta, tb))
+    assert a_rows.sum() == b_rows.sum() == 8 * 50 + 1
+    for key in ("t_s", "pos_enu_m", "vel_enu_m_s", "cmd_accel_enu_m_s2"):
+        np.testing.assert_array_equal(ta[key][a_rows], tb[key][b_rows], err_msg=key)
+    moved = np.abs(ta["pos_enu_m"][a_rows][-1] - ta["pos_enu_m"][a_rows][0]).max()
+    assert moved > 0.1  # the formation flew (not two identical holds)
+    for vid in range(3, 11):
+        ca, cb = (np.load(d / f"companion-{vid}.npz") for d in runs)
+        fa, fb = ((c["t_s"] >= 15.0) & (c["t_s"] <= 23.0) for c in (ca, cb))
+        assert fa.sum() == fb.sum() >= 8 * 50
+        for key in ("t_s", "e", "eps", "accel_cmd_enu", "bearings", "rates"):
+            np.testing.assert_array_equal(ca[key][fa], cb[key][fb], err_msg=f"{vid} {key}")
 
 
 @pytest.mark.integration

@@ -103,6 +103,22 @@ def test_e_m_from_shim_positions(sc: Scenario) -> None:
     assert core.e_m_now() == pytest.approx(0.0, abs=1e-4)
 
 
+def test_start_at_fixes_t0_unless_the_fleet_is_ready_late(sc: Scenario) -> None:
+    """Lockstep: t0 is the fixed start (a rerun is bit-identical) when the fleet is ready in
+    time, else as soon as possible, with a line saying why the rerun may differ."""
+    for ready_at, want_t0, late in ((3.25, 10.0, False), (9.5, 10.5, True)):
+        core = LaunchCore(sc, duration_s=10.0, start_at_s=10.0)
+        shim(core, ready_at, 0.2)
+        for vid in sc.ids:
+            status(core, vid, "ready", 0.3)
+        acts = core.tick(0.6)
+        (start,) = pubs(acts)
+        assert start.payload["t0_s"] == want_t0 == core.t0_s
+        said = " ".join(a.text for a in acts if isinstance(a, Say))
+        assert ("later than the start at 10 s" in said) is late, said
+        assert f"t0 = {want_t0:.2f} s" in said
+
+
 def test_not_ready_times_out_naming_the_laggards(sc: Scenario) -> None:
     core = LaunchCore(sc, 10.0, Timeouts(ready_s=5.0), now_s=0.0)
     shim(core, 1.0, 0.0)

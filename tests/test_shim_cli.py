@@ -50,6 +50,8 @@ def test_help_teaches_the_layout(capsys: pytest.CaptureFixture[str]) -> None:
         (["--broker", "http://x"], "--broker"),
         (["--base-port", "80"], "--base-port"),
         (["--fleet", "a/b"], "--fleet"),
+        (["--flight-epoch", "-1"], "--flight-epoch"),
+        (["--flight-epoch", "nan"], "--flight-epoch"),
     ],
 )
 def test_bad_options_exit_2_naming_the_field(
