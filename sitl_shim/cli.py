@@ -126,6 +126,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="stop after S seconds of sim time (default: run until interrupted)",
     )
     p.add_argument(
+        "--no-pipeline",
+        action="store_true",
+        help="lockstep: step every vehicle only once the whole fleet has answered a frame "
+        "(default: each as soon as its own answer is in, which overlaps the shim's physics "
+        "with the companions' work and flies the same flight)",
+    )
+    p.add_argument(
         "--flight-epoch",
         type=float,
         default=0.0,
@@ -272,6 +279,7 @@ def options_from_args(args: argparse.Namespace, world: Scenario) -> ShimOptions:
         base_port=int(args.base_port),
         duration_s=args.duration,
         flight_epoch_s=float(args.flight_epoch),
+        pipeline=not args.no_pipeline,
         clock=str(args.clock),
         host=args.bind,
         follow_peer=bool(args.follow_peer),

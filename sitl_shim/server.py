@@ -133,6 +133,10 @@ class ShimOptions:
     physics_hz: float = 250.0  # vehicle dynamics step (sim time; ticks stay 1 ms). The ideal
     # model is exact for any step (setpoints are held between frames, and a step always ends on a
     # sensor frame); the quadrotor's 0.12 s lag is well resolved at 4 ms.
+    # lockstep: while the gate holds a frame, step each vehicle to the next fleet-wide event (the
+    # next frame, status or publication) as soon as its own answer is in, so that its physics
+    # and telemetry overlap the other companions' work; the same calls, so the same flight
+    pipeline: bool = True
     max_batch_ticks: int = 50  # physics ticks between two looks at the sockets ...
     max_batch_wall_s: float = 0.002  # ... or this much wall time (asyncio reads one datagram
     # per socket per loop iteration, so the loop must come round often)
@@ -317,6 +321,10 @@ class Shim:
         self._write_task: asyncio.Task[None] | None = None
         self._last_overrun_log = -1e9
         self._last_hb_wall: dict[int, float] = {}
+        # pipelined lockstep (``ShimOptions.pipeline``): the held tick, where every vehicle steps
+        # to on its own, the step counter at the held tick, and who is there already
+        self._pipe: tuple[int, int, int] | None = None  # (from_tick, to_tick, unstepped0)
+        self._ahead: set[int] = set()
 
     # -- views ------------------------------------------------------------------------------
     @property
@@ -423,7 +431,10 @@ class Shim:
         vehicle = self.vehicles[vid]
 
         def handle(msg: Any, addr: tuple[str, int]) -> list[Any]:
-            replies = vehicle.handle(msg, self.clock.t_s)
+            pipe = self._pipe
+            # a vehicle already stepped ahead of the held tick lives at its own time
+            now_s = pipe[1] / 1000.0 if pipe is not None and vid in self._ahead else self.clock.t_s
+            replies = vehicle.handle(msg, now_s)
             gate = self.clock.gate
             if gate is not None and vid in self._gate_waiting:
                 # wake the held loop once, on the last answer (not on every message): only a
@@ -431,6 +442,8 @@ class Shim:
                 gated, sp_ms = vehicle.gate_state()
                 if not missing_answers({vid: sp_ms}, (vid,) if gated else (), gate.frame_ms):
                     self._gate_waiting.discard(vid)
+                    if pipe is not None and vid not in self._ahead:
+                        self._step_ahead(vid)
                     if not self._gate_waiting:
                         self._wake.set()
             return replies
@@ -467,6 +480,8 @@ class Shim:
                 verdict = self.clock.poll(wall, missing)
                 if not verdict.open:
                     self._gate_waiting = set(verdict.missing)
+                    if o.pipeline and self._pipe is None:
+                        self._begin_pipe(end_tick, set(verdict.missing))
                     self._wake.clear()
                     with contextlib.suppress(TimeoutError):
                         await asyncio.wait_for(self._wake.wait(), min(verdict.wait_s, 0.05))
@@ -480,6 +495,10 @@ class Shim:
                         frame_ms,
                         list(verdict.missing),
                     )
+                if self._pipe is not None:
+                    self._end_pipe()
+                    await asyncio.sleep(0)
+                    continue
             if end_tick is not None and self.clock.tick >= end_tick:
                 self._tick_events()
                 break
@@ -594,6 +613,63 @@ class Shim:
             if hb is not None:
                 self.endpoints[i].send([hb])
                 self._last_hb_wall[i] = wall
+
+    def _begin_pipe(self, end_tick: int | None, missing: set[int]) -> None:
+        """The gate holds the frame just published: until the next fleet-wide event (a frame,
+        a status, a queued publication, the end) every vehicle steps on its own. Step those
+        that need no answer (or already gave it) now, the others as their answers come."""
+        tick = self.clock.tick
+        nxt = [self._next_frame_tick, self._next_status_tick]
+        due_ms = self.sensors.next_publish_ms()
+        if due_ms is not None:  # a delayed frame (sensors.latency_s): published at its tick
+            nxt.append(due_ms)
+        if end_tick is not None:
+            nxt.append(end_tick)
+        to_tick = min(nxt)
+        if to_tick <= tick:
+            return
+        self._pipe = (tick, to_tick, self._unstepped_ticks)
+        self._ahead = set()
+        for vid in self.ids:
+            if vid not in missing:
+                self._step_ahead(vid)
+
+    def _step_ahead(self, vid: int) -> None:
+        """Vehicle ``vid`` through the pipelined ticks: exactly what ``_physics_step`` does to
+        it tick by tick (the same steps, the same telemetry at the same sim times)."""
+        assert self._pipe is not None
+        from_tick, to_tick, unstepped = self._pipe
+        v, ep = self.vehicles[vid], self.endpoints[vid]
+        tps, frame_tick = self._ticks_per_step, self._next_frame_tick
+        for tick1 in range(from_tick + 1, to_tick + 1):
+            now_s = tick1 / 1000.0
+            unstepped += 1
+            if unstepped >= tps or tick1 >= frame_tick:
+                v.step(now_s, unstepped * PHYSICS_DT_S)
+                unstepped = 0
+            msgs = v.telemetry_due(now_s)
+            if msgs:
+                ep.send(msgs)
+                if any(isinstance(m, mavlink.MAVLink_heartbeat_message) for m in msgs):
+                    self._last_hb_wall[vid] = time.monotonic()
+        self._ahead.add(vid)
+
+    def _end_pipe(self) -> None:
+        """The gate opened (every answer in, or its timeout): the rest step too, and the sim
+        clock moves to the event the pipeline ran to."""
+        assert self._pipe is not None
+        from_tick, to_tick, unstepped = self._pipe
+        for vid in self.ids:
+            if vid not in self._ahead:
+                self._step_ahead(vid)
+        for tick1 in range(from_tick + 1, to_tick + 1):  # the step counter, as each vehicle's
+            unstepped += 1
+            if unstepped >= self._ticks_per_step or tick1 >= self._next_frame_tick:
+                unstepped = 0
+        self._unstepped_ticks = unstepped
+        self.clock.advance(to_tick - from_tick)
+        self._pipe = None
+        self._ahead = set()
 
     def _physics_step(self) -> None:
         """One 1 ms tick. Vehicles step every ``physics_hz`` period and always at the tick of a

@@ -78,19 +78,37 @@ def test_small5_both_controllers_through_the_stack(tmp_path: Path) -> None:
 
 
 @pytest.mark.integration
-def test_a_lockstep_rerun_is_bit_identical(tmp_path: Path) -> None:
-    """Lockstep is for reproducible numbers: the same command flown twice gives the same flight
-    to the last bit from the fixed start on (ground truth and every companion's record). Before
-    the fixed start, t0 followed the sim time the fleet happened to be ready at (5.0 / 7.5 s in
-    two runs), which shifted every time stamp's rounding and moved e_m's minimum by 3 %."""
+async def test_a_lockstep_rerun_is_bit_identical(
+    tmp_path: Path, mosquitto: tuple[str, int]
+) -> None:
+    """Lockstep is for reproducible numbers: the same flight flown twice is the same to the last
+    bit from the fixed start on (ground truth and every companion's record), and the shim's
+    pipelined lockstep (each vehicle stepped as soon as its own answer is in) flies exactly what
+    stepping the fleet together does: the second flight runs ``sitl-shim --no-pipeline``.
+    Before the fixed start, t0 followed the sim time the fleet happened to be ready at (5.0 /
+    7.5 s in two runs), which shifted every stamp's rounding and moved e_m's minimum by 3 %."""
+    from fleet.broker import BrokerAddress
+    from fleet.flight import Flight, FlightOptions, RunPaths, fly_once, write_effective_scenario
+    from formation.scenario import load_scenario
+
+    sc = load_scenario(ROOT / "configs" / "paper10.yaml")
     runs = []
-    for name in ("a", "b"):
+    for name, shim_extra in (("a", ()), ("b", ("--no-pipeline",))):
         out = tmp_path / name
-        args = ["run", "configs/paper10.yaml", "--controller", "sta", "--duration", "8"]
-        r = _fleet([*args, "--start-at", "15", "--no-report", "--out", str(out)], timeout_s=240)
-        assert r.returncode == 0, r.stderr[-3000:]
-        run = json.loads((out / "sta" / "run.json").read_text())
-        assert run["t0_s"] == 15.0, run  # ready well before 15 s of sim time
+        flight = Flight(
+            sc,
+            write_effective_scenario(sc, out),
+            RunPaths(out, "sta"),
+            BrokerAddress(*mosquitto),
+            duration_s=8.0,
+            start_at_s=15.0,
+        )
+        lines: list[str] = []
+        opts = FlightOptions(shim_extra=shim_extra, stagger=False)
+        res = await fly_once(flight, opts, log=lines.append)
+        assert res.ok, (res.reason, res.problems, lines[-20:])
+        assert res.t0_s == 15.0, lines  # ready well before 15 s of sim time
+        assert res.shim_timeouts == 0
         runs.append(out / "sta")
     ta, tb = (np.load(d / "truth.npz") for d in runs)
     meta = json.loads(str(ta["meta_json"]))
