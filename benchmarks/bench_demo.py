@@ -70,11 +70,14 @@ def one_run(args: argparse.Namespace, broker: str) -> dict[str, Any]:
     assert proc.stderr is not None
     starts: dict[str, float] = {}
     ends: dict[str, float] = {}
+    held: dict[str, float] = {}  # sim time from the start line to t0 (lockstep's fixed start)
     for line in proc.stderr:  # the launcher's progress, passed on, timed as it comes
         sys.stderr.write(line)
         m = re.match(r"\[(\w+)\] ", line)
         if m and "companions ready at sim t" in line:
             starts.setdefault(m.group(1), time.perf_counter())
+            if g := re.search(r"ready at sim t ([\d.]+) s: start, t0 = ([\d.]+) s", line):
+                held[m.group(1)] = float(g.group(2)) - float(g.group(1))
         elif m and "s reached: holding" in line:
             ends.setdefault(m.group(1), time.perf_counter())
     proc.wait(timeout=1800)
@@ -100,13 +103,16 @@ def one_run(args: argparse.Namespace, broker: str) -> dict[str, Any]:
                 continue
             run = json.loads((out / k / "run.json").read_text())
             formation_wall = ends[k] - starts[k] if k in starts and k in ends else None
+            span = float(run["duration_s"]) + held.get(k, 0.0)
             result[k] = {
                 "flight_wall_s": run["wall_s"],
                 "sim_per_wall": round(float(run["duration_s"]) / float(run["wall_s"]), 3),
+                # the start line to the end: the hold until the fixed t0 and the formation
                 "formation_wall_s": None if formation_wall is None else round(formation_wall, 2),
+                "held_before_t0_s": round(held.get(k, 0.0), 2),
                 "formation_sim_per_wall": None
                 if formation_wall is None
-                else round(float(run["duration_s"]) / formation_wall, 3),
+                else round(span / formation_wall, 3),
                 "lockstep_timeouts": run["lockstep_timeouts"],
                 "stack_table_ii": s[k]["table_ii"],
                 "lab_table_ii": s.get("lab", {}).get(k, {}).get("table_ii"),

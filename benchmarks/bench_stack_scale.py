@@ -8,8 +8,9 @@ with one companion process per vehicle and with companions hosted together
 
 Each run flies the stacked-ring scenario of that size (``tools.stacked_rings``: 10 agents per
 ring, the ring20/ring30 pattern, with ring20's conditions) with STA for ``--duration`` s of
-flight, without the report. Measured: sim/wall over the flight (the flight time divided by the
-wall time from the launcher's "start" line to its "flight time reached" line), the whole run's
+flight, without the report. Measured: sim/wall over the flight (the sim time from the launcher's
+"start" line to its "flight time reached" line, i.e. the flight and the hold until lockstep's
+fixed t0, divided by the wall time between the two lines), the whole run's
 wall time, CPU seconds per process kind over the flight (shim, companions, broker, launcher,
 read from /proc every 0.5 s), voluntary + involuntary context switches (wakeups), UDP datagrams
 the machine received (/proc/net/snmp: every process on the machine, not only ours), the load
@@ -47,6 +48,7 @@ RESULTS = ROOT / "benchmarks" / "results" / "stack_scale.json"
 PLOT = ROOT / "docs" / "img" / "stack_scaling.png"
 FLEET = [sys.executable, "-c", "import sys; from fleet.cli import main; sys.exit(main())"]
 HZ = os.sysconf("SC_CLK_TCK")
+START_LINE = re.compile(r"ready at sim t ([\d.]+) s: start, t0 = ([\d.]+) s")
 
 
 def _role(cmd: list[str]) -> str:
@@ -206,6 +208,7 @@ def one_run(n: int, mode: str, duration_s: float, broker: str, work: Path) -> di
     sampler = Sampler(proc.pid)
     sampler.start()
     t_start = t_end = None
+    ready_sim = t0_sim = None
     lines: list[str] = []
     assert proc.stderr is not None
     for line in proc.stderr:
@@ -213,6 +216,8 @@ def one_run(n: int, mode: str, duration_s: float, broker: str, work: Path) -> di
         lines.append(line.rstrip())
         if t_start is None and "companions ready at sim t" in line:
             t_start = now
+            if m := START_LINE.search(line):  # sim time at the start line, and t0 (--start-at)
+                ready_sim, t0_sim = float(m.group(1)), float(m.group(2))
         if t_end is None and "s reached: holding" in line:
             t_end = now
     rc = proc.wait()
@@ -242,6 +247,8 @@ def one_run(n: int, mode: str, duration_s: float, broker: str, work: Path) -> di
         res["error"] = "\n".join(lines[-15:])
         return res
     flight_wall = t_end - t_start
+    # the sim time from the start line to the end: the flight plus the hold until a fixed t0
+    span = duration_s if ready_sim is None or t0_sim is None else t0_sim + duration_s - ready_sim
     a, b = sampler.at(t_start), sampler.at(t_end)
     dt = b["t"] - a["t"]
     ours = 0.0
@@ -253,7 +260,7 @@ def one_run(n: int, mode: str, duration_s: float, broker: str, work: Path) -> di
         cpu[role] = {
             "cpu_s": round(d, 2),
             "cores": round(d / dt, 3) if dt > 0 else None,
-            "cpu_ms_per_sim_s_per_vehicle": round(1e3 * d / duration_s / n, 2),
+            "cpu_ms_per_sim_s_per_vehicle": round(1e3 * d / span / n, 2),
             "wakeups_per_s": round((r["ctx"] - r0["ctx"]) / dt) if dt > 0 else None,
             "processes": int(r["procs"]),
             "rss_mb_at_end_of_flight": round(r.get("rss_kb", 0) / 1024, 1),
@@ -261,11 +268,12 @@ def one_run(n: int, mode: str, duration_s: float, broker: str, work: Path) -> di
     busy = b["busy_s"] - a["busy_s"]
     res.update(
         flight_wall_s=round(flight_wall, 2),
-        sim_per_wall=round(duration_s / flight_wall, 3),
+        sim_span_s=round(span, 2),
+        sim_per_wall=round(span / flight_wall, 3),
         cpu=cpu,
         our_cores=round(ours / dt, 3) if dt > 0 else None,
         others_cores=round(max(0.0, busy - ours) / dt, 3) if dt > 0 else None,
-        udp_in_per_sim_s=round((b["udp_in"] - a["udp_in"]) / duration_s),
+        udp_in_per_sim_s=round((b["udp_in"] - a["udp_in"]) / span),
     )
     return res
 
