@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import functools
 import math
+import struct
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any, Protocol
 
@@ -261,13 +262,21 @@ class EstimatorList:
     def reset(self) -> None:
         self.items = [make() for make in self._makers]
         self.uses_input = not all(isinstance(e, _NoInput) for e in self.items)
+        # InputKalman keeps its estimates as floats: the rows are built from them directly
+        self._floats = all(isinstance(e, InputKalman) for e in self.items)
 
     @property
     def bearings(self) -> FloatArray:
+        if self._floats:
+            rows = [e.estimate()[0] for e in self.items]  # type: ignore[attr-defined]
+            return np.array(rows, dtype=float).reshape(self.n, 3)
         return np.array([e.bearing for e in self.items], dtype=float).reshape(self.n, 3)
 
     @property
     def rates(self) -> FloatArray:
+        if self._floats:
+            rows = [e.estimate()[1] for e in self.items]  # type: ignore[attr-defined]
+            return np.array(rows, dtype=float).reshape(self.n, 3)
         return np.array([e.rate for e in self.items], dtype=float).reshape(self.n, 3)
 
     @property
@@ -285,11 +294,13 @@ class EstimatorList:
         if g.shape != (len(rows), 3):
             raise ValueError(f"g must have shape ({len(rows)}, 3), got {g.shape}")
         items = self.items
-        return np.array([items[i].update(t_s, gi) for i, gi in zip(rows, g, strict=True)], bool)
+        gl = g.tolist()  # rows of floats (the same values; cheaper to take apart than arrays)
+        return np.array([items[i].update(t_s, gi) for i, gi in zip(rows, gl, strict=True)], bool)
 
     def known_input_many(self, t_s: float, accel_m_s2: FloatArray) -> None:
         """Edge ``i``'s follower commands ``accel_m_s2[i]`` from ``t_s`` on."""
-        for est, a in zip(self.items, accel_m_s2, strict=True):
+        rows = accel_m_s2.tolist() if isinstance(accel_m_s2, np.ndarray) else accel_m_s2
+        for est, a in zip(self.items, rows, strict=True):
             est.known_input(t_s, a)
 
 
@@ -502,11 +513,11 @@ class InputKalman:
         self._r = [0.0, 0.0, 0.0]  # ġ
         self._b = [0.0, 0.0, 0.0]  # β
         self._j = [0.0, 0.0, 0.0]  # β̇ (q_jerk > 0 only)
-        self._p = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)  # p00, p01, p02, p11, p12, p22
+        self._p: tuple[float, ...] = (0.0,) * 6  # p00, p01, p02, p11, p12, p22
         # q_jerk > 0: the 4 × 4 covariance of (g, ġ, β, β̇), upper triangle row by row
         self._p4: tuple[float, ...] = (0.0,) * 10
         self._a = (0.0, 0.0, 0.0)  # modelled achieved acceleration at self._t
-        self._vu = [0.0, 0.0, 0.0]  # the velocity the commands explain, at self._t
+        self._vu: Sequence[float] = (0.0, 0.0, 0.0)  # the velocity the commands explain, at self._t
         self._t: float | None = None
         self._ahead_key: object = None
         self._ahead_val: tuple[list[float], list[float]] = ([], [])
@@ -520,6 +531,10 @@ class InputKalman:
     def rate(self) -> FloatArray:
         """The bearing-rate estimate [1/s] (at the last sample time + ``lead_s``)."""
         return np.array(self._ahead()[1] if self.lead_s > 0 else self._r)
+
+    def estimate(self) -> tuple[Sequence[float], Sequence[float]]:
+        """(``bearing``, ``rate``) as floats (read only)."""
+        return self._ahead() if self.lead_s > 0 else (self._g, self._r)
 
     def _ahead(self) -> tuple[list[float], list[float]]:
         """``_predicted``, computed once per change of state or input."""
@@ -563,64 +578,30 @@ class InputKalman:
             u = (ux, uy, uz)
         return u
 
-    def _integrate(
-        self, t0: float, t1: float
-    ) -> tuple[list[float], list[float], tuple[float, float, float], list[float], int]:
+    def _integrate(self, t0: float, t1: float) -> _Motion:
         """The own motion the commands explain over [t0, t1], from the modelled state at t0:
         ``dp`` = ∫ (v_u(t) − v_u(t0)) dt [m] and ``dv`` = v_u(t1) − v_u(t0) [m/s], where
         ``a`` follows the commands through the lag and ``v̇_u = a − drag·v_u``; also the
         modelled acceleration and v_u at t1 and the index of the first command not yet in
-        effect. Exact for commands held between their times."""
-        inputs = self._inputs
-        n = len(inputs)
-        k = 0
-        u: tuple[float, ...] = (0.0, 0.0, 0.0)
-        while k < n and inputs[k][0] <= t0:
-            u = inputs[k][1:]
-            k += 1
-        a = list(self._a)
-        v = list(self._vu)
-        v0 = list(self._vu)
-        dp = [0.0, 0.0, 0.0]
-        tau = self.tau_s
-        drag = self.drag_per_s
-        if tau > 0 and drag > 0 and abs(drag * tau - 1.0) < 1e-6:
-            drag *= 1.0 + 1e-5  # the double pole: its neighbour, to 1e-5
-        t = t0
-        while t < t1:
-            t_next = inputs[k][0] if k < n and inputs[k][0] < t1 else t1
-            h = t_next - t
-            if drag > 0:
-                ed = math.exp(-drag * h)
-                fd = (1.0 - ed) / drag
-                gd = (h - fd) / drag
-            else:
-                ed, fd, gd = 1.0, h, 0.5 * h * h
-            if tau > 0:
-                e1 = math.exp(-h / tau)
-                ft = tau * (1.0 - e1)
-                if drag > 0:
-                    kk = 1.0 / (drag - 1.0 / tau)
-                    a1, a2 = kk * (e1 - ed), kk * (ft - fd)
-                else:
-                    a1, a2 = ft, tau * (h - ft)
-            else:
-                e1, a1, a2 = 0.0, 0.0, 0.0
-            for c in range(3):
-                uc = u[c]
-                d = a[c] - uc
-                vc = v[c]
-                dp[c] += vc * fd + uc * gd + d * a2 - v0[c] * h
-                v[c] = vc * ed + uc * fd + d * a1
-                a[c] = uc + d * e1
-            t = t_next
-            if k < n and inputs[k][0] <= t:
-                u = inputs[k][1:]
-                k += 1
-        dv = [v[c] - v0[c] for c in range(3)]
-        return dp, dv, (a[0], a[1], a[2]), v, k
+        effect. Exact for commands held between their times.
 
-    def _input_effect(self, t0: float, t1: float) -> tuple[list[float], list[float]]:
+        A pure function of (t0, t1, the commands, the modelled state, tau, drag): every
+        neighbour of a follower has the same commands and state, so it is computed once per
+        frame and looked up (by the arguments' bit patterns) for the others."""
+        args = (t0, t1, self.tau_s, self.drag_per_s, *self._a, *self._vu)
+        for c in self._inputs:
+            args += c
+        key = _pack(len(args), args)
+        hit = _MOTION.get(key)
+        if hit is None:
+            if len(_MOTION) >= _MEMO_MAX:
+                _MOTION.clear()
+            hit = _MOTION[key] = _integrate(
+                self._inputs, self._a, self._vu, t0, t1, self.tau_s, self.drag_per_s
+            )
+        return hit
+
+    def _input_effect(self, t0: float, t1: float) -> tuple[Sequence[float], Sequence[float]]:
         """``_integrate``, advancing the modelled state to t1 and forgetting the commands
         that can no longer matter."""
         dp, dv, self._a, self._vu, k = self._integrate(t0, t1)
@@ -635,21 +616,29 @@ class InputKalman:
         lead = self.lead_s
         if lead <= 0 or self._t is None:
             return g, r
-        dp, dv, _, _, _ = self._integrate(self._t, self._t + lead)
+        (dp0, dp1, dp2), (dv0, dv1, dv2), _, _, _ = self._integrate(self._t, self._t + lead)
         rho = self.rho
-        gd = g[0] * dp[0] + g[1] * dp[1] + g[2] * dp[2]
-        gv = g[0] * dv[0] + g[1] * dv[1] + g[2] * dv[2]
+        # per component as written once for c in 0..2 (unrolled: the same operations)
+        g0, g1, g2 = g
+        r0, r1, r2 = r
+        b0, b1, b2 = b
+        gd = g0 * dp0 + g1 * dp1 + g2 * dp2
+        gv = g0 * dv0 + g1 * dv1 + g2 * dv2
         h2 = 0.5 * lead * lead
-        gp = [g[c] + lead * r[c] + h2 * b[c] - rho * (dp[c] - g[c] * gd) for c in range(3)]
-        rp = [r[c] + lead * b[c] - rho * (dv[c] - g[c] * gv) for c in range(3)]
+        x0 = g0 + lead * r0 + h2 * b0 - rho * (dp0 - g0 * gd)
+        x1 = g1 + lead * r1 + h2 * b1 - rho * (dp1 - g1 * gd)
+        x2 = g2 + lead * r2 + h2 * b2 - rho * (dp2 - g2 * gd)
+        y0 = r0 + lead * b0 - rho * (dv0 - g0 * gv)
+        y1 = r1 + lead * b1 - rho * (dv1 - g1 * gv)
+        y2 = r2 + lead * b2 - rho * (dv2 - g2 * gv)
         if self.q_jerk > 0:
-            j, h3 = self._j, lead * h2 / 3.0
-            gp = [gp[c] + h3 * j[c] for c in range(3)]
-            rp = [rp[c] + h2 * j[c] for c in range(3)]
-        n = math.sqrt(gp[0] * gp[0] + gp[1] * gp[1] + gp[2] * gp[2]) or 1.0
-        gp = [gp[0] / n, gp[1] / n, gp[2] / n]
-        dr = gp[0] * rp[0] + gp[1] * rp[1] + gp[2] * rp[2]
-        return gp, [rp[c] - gp[c] * dr for c in range(3)]
+            (j0, j1, j2), h3 = self._j, lead * h2 / 3.0
+            x0, x1, x2 = x0 + h3 * j0, x1 + h3 * j1, x2 + h3 * j2
+            y0, y1, y2 = y0 + h2 * j0, y1 + h2 * j1, y2 + h2 * j2
+        n = math.sqrt(x0 * x0 + x1 * x1 + x2 * x2) or 1.0
+        x0, x1, x2 = x0 / n, x1 / n, x2 / n
+        dr = x0 * y0 + x1 * y1 + x2 * y2
+        return [x0, x1, x2], [y0 - x0 * dr, y1 - x1 * dr, y2 - x2 * dr]
 
     def update(self, t_s: float, g: FloatArray) -> bool:
         try:
@@ -691,37 +680,13 @@ class InputKalman:
             self._correct_jerk(h, (gx, gy, gz), gp, rp)
             self._t = t_s
             return True
-        # covariance: F P Fᵀ + Q, F = [[1, h, h²/2], [0, 1, h], [0, 0, 1]]
-        p00, p01, p02, p11, p12, p22 = self._p
-        a0 = p00 + h * p01 + h2 * p02
-        a1 = p01 + h * p11 + h2 * p12
-        a2 = p02 + h * p12 + h2 * p22
-        b1 = p11 + h * p12
-        b2 = p12 + h * p22
-        m00 = a0 + h * a1 + h2 * a2
-        m01 = a1 + h * a2
-        m02 = a2
-        m11 = b1 + h * b2
-        m12 = b2
-        m22 = p22
-        q, qb = self.q, self.q_bias
-        h3 = h * h * h
-        m00 += q * h3 / 3.0 + qb * h3 * h * h / 20.0
-        m01 += q * h * h / 2.0 + qb * h3 * h / 8.0
-        m02 += qb * h3 / 6.0
-        m11 += q * h + qb * h3 / 3.0
-        m12 += qb * h * h / 2.0
-        m22 += qb * h
-        s = m00 + self.r
-        k0, k1, k2 = m00 / s, m01 / s, m02 / s
-        self._p = (
-            m00 - k0 * m00,
-            m01 - k0 * m01,
-            m02 - k0 * m02,
-            m11 - k1 * m01,
-            m12 - k1 * m02,
-            m22 - k2 * m02,
-        )
+        key = _pack(10, (*self._p, h, self.q, self.q_bias, self.r))
+        cov = _COV3.get(key)
+        if cov is None:
+            if len(_COV3) >= _MEMO_MAX:
+                _COV3.clear()
+            cov = _COV3[key] = _cov3(self._p, h, self.q, self.q_bias, self.r)
+        self._p, (k0, k1, k2) = cov
         meas = (gx, gy, gz)
         inn = [meas[c] - gp[c] for c in range(3)]
         gn = [gp[c] + k0 * inn[c] for c in range(3)]
@@ -748,44 +713,13 @@ class InputKalman:
         gp = [gp[c] + h3 * j0[c] for c in range(3)]
         rp = [rp[c] + h2 * j0[c] for c in range(3)]
         bp = [b0[c] + h * j0[c] for c in range(3)]
-        # covariance: F P Fᵀ + Q, F the constant-jerk chain [[1, h, h²/2, h³/6], …]
-        p00, p01, p02, p03, p11, p12, p13, p22, p23, p33 = self._p4
-        f = (h, h2, h3)  # F[i][i+1], F[i][i+2], F[i][i+3]
-        # A = F P (rows), then M = A Fᵀ; P symmetric
-        p = ((p00, p01, p02, p03), (p01, p11, p12, p13), (p02, p12, p22, p23), (p03, p13, p23, p33))
-        a = [
-            [p[0][k] + f[0] * p[1][k] + f[1] * p[2][k] + f[2] * p[3][k] for k in range(4)],
-            [p[1][k] + f[0] * p[2][k] + f[1] * p[3][k] for k in range(4)],
-            [p[2][k] + f[0] * p[3][k] for k in range(4)],
-            list(p[3]),
-        ]
-
-        def m(i: int, j: int) -> float:
-            row = a[i]
-            if j == 0:
-                return row[0] + f[0] * row[1] + f[1] * row[2] + f[2] * row[3]
-            if j == 1:
-                return row[1] + f[0] * row[2] + f[1] * row[3]
-            if j == 2:
-                return row[2] + f[0] * row[3]
-            return row[3]
-
-        mm = [[m(i, j) for j in range(4)] for i in range(4)]
-        # white noise q on ġ's derivative, q_bias on β's, q_jerk on β̇'s: Q_ij of noise entering
-        # the chain at state k is q h^(2k−i−j+1) / ((k−i)! (k−j)! (2k−i−j+1))
-        for k, dens in ((1, self.q), (2, self.q_bias), (3, self.q_jerk)):
-            if dens == 0.0:
-                continue
-            for i in range(k + 1):
-                for j in range(i, k + 1):
-                    e = 2 * k - i - j + 1
-                    v = dens * h**e / (_FACT[k - i] * _FACT[k - j] * e)
-                    mm[i][j] += v
-                    if j != i:
-                        mm[j][i] += v
-        s = mm[0][0] + self.r
-        kg = [mm[i][0] / s for i in range(4)]
-        self._p4 = tuple(mm[i][j] - kg[i] * mm[0][j] for i in range(4) for j in range(i, 4))
+        key = _pack(15, (*self._p4, h, self.q, self.q_bias, self.q_jerk, self.r))
+        cov = _COV4.get(key)
+        if cov is None:
+            if len(_COV4) >= _MEMO_MAX:
+                _COV4.clear()
+            cov = _COV4[key] = _cov4(self._p4, h, self.q, self.q_bias, self.q_jerk, self.r)
+        self._p4, kg = cov
         inn = [meas[c] - gp[c] for c in range(3)]
         gn = [gp[c] + kg[0] * inn[c] for c in range(3)]
         n = math.sqrt(gn[0] * gn[0] + gn[1] * gn[1] + gn[2] * gn[2]) or 1.0
@@ -797,6 +731,169 @@ class InputKalman:
             out.append([xn[c] - gn[c] * d for c in range(3)])
         self._g = gn
         self._r, self._b, self._j = out
+
+
+_Vec3 = tuple[float, float, float]
+# (dp, dv, a at t1, v_u at t1, index of the first command not yet in effect)
+_Motion = tuple[tuple[float, ...], tuple[float, ...], _Vec3, tuple[float, ...], int]
+_MEMO_MAX = 256
+_MOTION: dict[bytes, _Motion] = {}
+_COV3: dict[bytes, tuple[tuple[float, ...], tuple[float, float, float]]] = {}
+_COV4: dict[bytes, tuple[tuple[float, ...], tuple[float, ...]]] = {}
+_PACKERS: dict[int, Callable[..., bytes]] = {}
+
+
+def _pack(n: int, args: tuple[float, ...]) -> bytes:
+    """The bit patterns of ``n`` floats (a memo key: -0.0 and 0.0 differ, a NaN is itself)."""
+    pk = _PACKERS.get(n)
+    if pk is None:
+        pk = _PACKERS[n] = struct.Struct(f"{n}d").pack
+    return pk(*args)
+
+
+def _integrate(
+    inputs: Sequence[tuple[float, float, float, float]],
+    a0: Sequence[float],
+    vu0: Sequence[float],
+    t0: float,
+    t1: float,
+    tau: float,
+    drag: float,
+) -> _Motion:
+    """``InputKalman._integrate``'s arithmetic (the modelled state ``a0``, ``vu0`` at t0)."""
+    n = len(inputs)
+    k = 0
+    u: tuple[float, ...] = (0.0, 0.0, 0.0)
+    while k < n and inputs[k][0] <= t0:
+        u = inputs[k][1:]
+        k += 1
+    a = list(a0)
+    v = list(vu0)
+    v0 = list(vu0)
+    dp = [0.0, 0.0, 0.0]
+    if tau > 0 and drag > 0 and abs(drag * tau - 1.0) < 1e-6:
+        drag *= 1.0 + 1e-5  # the double pole: its neighbour, to 1e-5
+    t = t0
+    while t < t1:
+        t_next = inputs[k][0] if k < n and inputs[k][0] < t1 else t1
+        h = t_next - t
+        if drag > 0:
+            ed = math.exp(-drag * h)
+            fd = (1.0 - ed) / drag
+            gd = (h - fd) / drag
+        else:
+            ed, fd, gd = 1.0, h, 0.5 * h * h
+        if tau > 0:
+            e1 = math.exp(-h / tau)
+            ft = tau * (1.0 - e1)
+            if drag > 0:
+                kk = 1.0 / (drag - 1.0 / tau)
+                a1, a2 = kk * (e1 - ed), kk * (ft - fd)
+            else:
+                a1, a2 = ft, tau * (h - ft)
+        else:
+            e1, a1, a2 = 0.0, 0.0, 0.0
+        for c in range(3):
+            uc = u[c]
+            d = a[c] - uc
+            vc = v[c]
+            dp[c] += vc * fd + uc * gd + d * a2 - v0[c] * h
+            v[c] = vc * ed + uc * fd + d * a1
+            a[c] = uc + d * e1
+        t = t_next
+        if k < n and inputs[k][0] <= t:
+            u = inputs[k][1:]
+            k += 1
+    dv = [v[c] - v0[c] for c in range(3)]
+    return (tuple(dp), tuple(dv), (a[0], a[1], a[2]), tuple(v), k)
+
+
+def _cov3(
+    p: tuple[float, ...], h: float, q: float, qb: float, r: float
+) -> tuple[tuple[float, ...], tuple[float, float, float]]:
+    """The three-state filter's covariance update over ``h`` (a pure function of the
+    covariance, the interval and the noises: the same for every neighbour of a follower, which
+    are sampled together): the new covariance and the gains (k0, k1, k2)."""
+    h2 = 0.5 * h * h
+    # covariance: F P Fᵀ + Q, F = [[1, h, h²/2], [0, 1, h], [0, 0, 1]]
+    p00, p01, p02, p11, p12, p22 = p
+    a0 = p00 + h * p01 + h2 * p02
+    a1 = p01 + h * p11 + h2 * p12
+    a2 = p02 + h * p12 + h2 * p22
+    b1 = p11 + h * p12
+    b2 = p12 + h * p22
+    m00 = a0 + h * a1 + h2 * a2
+    m01 = a1 + h * a2
+    m02 = a2
+    m11 = b1 + h * b2
+    m12 = b2
+    m22 = p22
+    h3 = h * h * h
+    m00 += q * h3 / 3.0 + qb * h3 * h * h / 20.0
+    m01 += q * h * h / 2.0 + qb * h3 * h / 8.0
+    m02 += qb * h3 / 6.0
+    m11 += q * h + qb * h3 / 3.0
+    m12 += qb * h * h / 2.0
+    m22 += qb * h
+    s = m00 + r
+    k0, k1, k2 = m00 / s, m01 / s, m02 / s
+    p_new = (
+        m00 - k0 * m00,
+        m01 - k0 * m01,
+        m02 - k0 * m02,
+        m11 - k1 * m01,
+        m12 - k1 * m02,
+        m22 - k2 * m02,
+    )
+    return p_new, (k0, k1, k2)
+
+
+def _cov4(
+    p4: tuple[float, ...], h: float, q: float, q_bias: float, q_jerk: float, r: float
+) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """The four-state filter's covariance update over ``h`` (``q_jerk > 0``; a pure function,
+    as ``_cov3``): the new covariance (upper triangle row by row) and the gains."""
+    h2 = 0.5 * h * h
+    h3 = h * h2 / 3.0
+    # covariance: F P Fᵀ + Q, F the constant-jerk chain [[1, h, h²/2, h³/6], …]
+    p00, p01, p02, p03, p11, p12, p13, p22, p23, p33 = p4
+    f = (h, h2, h3)  # F[i][i+1], F[i][i+2], F[i][i+3]
+    # A = F P (rows), then M = A Fᵀ; P symmetric
+    p = ((p00, p01, p02, p03), (p01, p11, p12, p13), (p02, p12, p22, p23), (p03, p13, p23, p33))
+    a = [
+        [p[0][k] + f[0] * p[1][k] + f[1] * p[2][k] + f[2] * p[3][k] for k in range(4)],
+        [p[1][k] + f[0] * p[2][k] + f[1] * p[3][k] for k in range(4)],
+        [p[2][k] + f[0] * p[3][k] for k in range(4)],
+        list(p[3]),
+    ]
+
+    def m(i: int, j: int) -> float:
+        row = a[i]
+        if j == 0:
+            return row[0] + f[0] * row[1] + f[1] * row[2] + f[2] * row[3]
+        if j == 1:
+            return row[1] + f[0] * row[2] + f[1] * row[3]
+        if j == 2:
+            return row[2] + f[0] * row[3]
+        return row[3]
+
+    mm = [[m(i, j) for j in range(4)] for i in range(4)]
+    # white noise q on ġ's derivative, q_bias on β's, q_jerk on β̇'s: Q_ij of noise entering
+    # the chain at state k is q h^(2k−i−j+1) / ((k−i)! (k−j)! (2k−i−j+1))
+    for k, dens in ((1, q), (2, q_bias), (3, q_jerk)):
+        if dens == 0.0:
+            continue
+        for i in range(k + 1):
+            for j in range(i, k + 1):
+                e = 2 * k - i - j + 1
+                v = dens * h**e / (_FACT[k - i] * _FACT[k - j] * e)
+                mm[i][j] += v
+                if j != i:
+                    mm[j][i] += v
+    s = mm[0][0] + r
+    kg = tuple(mm[i][0] / s for i in range(4))
+    p_new = tuple(mm[i][j] - kg[i] * mm[0][j] for i in range(4) for j in range(i, 4))
+    return p_new, kg
 
 
 _FACT = (1.0, 1.0, 2.0, 6.0)
