@@ -663,21 +663,28 @@ class InputKalman:
             self._t = t_s
             return True
         h = t_s - self._t
-        dp, dv = self._input_effect(self._t, t_s)
-        g0, r0, b0 = self._g, self._r, self._b
+        (dp0, dp1, dp2), (dv0, dv1, dv2) = self._input_effect(self._t, t_s)
+        # per component as written once for c in 0..2 (unrolled: the same operations)
+        g0, g1, g2 = self._g
+        r0, r1, r2 = self._r
+        b0, b1, b2 = self._b
         h2 = 0.5 * h * h
         rho = self.rho
         if rho:  # the known input, through the tangent projector of the current bearing
-            gd = g0[0] * dp[0] + g0[1] * dp[1] + g0[2] * dp[2]
-            gv = g0[0] * dv[0] + g0[1] * dv[1] + g0[2] * dv[2]
-            ip = [rho * (dp[c] - g0[c] * gd) for c in range(3)]
-            iv = [rho * (dv[c] - g0[c] * gv) for c in range(3)]
+            gd = g0 * dp0 + g1 * dp1 + g2 * dp2
+            gv = g0 * dv0 + g1 * dv1 + g2 * dv2
+            ip0, ip1, ip2 = rho * (dp0 - g0 * gd), rho * (dp1 - g1 * gd), rho * (dp2 - g2 * gd)
+            iv0, iv1, iv2 = rho * (dv0 - g0 * gv), rho * (dv1 - g1 * gv), rho * (dv2 - g2 * gv)
         else:
-            ip = iv = [0.0, 0.0, 0.0]
-        gp = [g0[c] + h * r0[c] + h2 * b0[c] - ip[c] for c in range(3)]
-        rp = [r0[c] + h * b0[c] - iv[c] for c in range(3)]
+            ip0 = ip1 = ip2 = iv0 = iv1 = iv2 = 0.0
+        gp0 = g0 + h * r0 + h2 * b0 - ip0
+        gp1 = g1 + h * r1 + h2 * b1 - ip1
+        gp2 = g2 + h * r2 + h2 * b2 - ip2
+        rp0 = r0 + h * b0 - iv0
+        rp1 = r1 + h * b1 - iv1
+        rp2 = r2 + h * b2 - iv2
         if self.q_jerk > 0:
-            self._correct_jerk(h, (gx, gy, gz), gp, rp)
+            self._correct_jerk(h, (gx, gy, gz), (gp0, gp1, gp2), (rp0, rp1, rp2))
             self._t = t_s
             return True
         key = _pack(10, (*self._p, h, self.q, self.q_bias, self.r))
@@ -687,50 +694,53 @@ class InputKalman:
                 _COV3.clear()
             cov = _COV3[key] = _cov3(self._p, h, self.q, self.q_bias, self.r)
         self._p, (k0, k1, k2) = cov
-        meas = (gx, gy, gz)
-        inn = [meas[c] - gp[c] for c in range(3)]
-        gn = [gp[c] + k0 * inn[c] for c in range(3)]
-        n = math.sqrt(gn[0] * gn[0] + gn[1] * gn[1] + gn[2] * gn[2]) or 1.0
-        gn = [gn[0] / n, gn[1] / n, gn[2] / n]
-        rn = [rp[c] + k1 * inn[c] for c in range(3)]
-        bn = [b0[c] + k2 * inn[c] for c in range(3)]
-        dr = gn[0] * rn[0] + gn[1] * rn[1] + gn[2] * rn[2]
-        db = gn[0] * bn[0] + gn[1] * bn[1] + gn[2] * bn[2]
-        self._g = gn
-        self._r = [rn[c] - gn[c] * dr for c in range(3)]
-        self._b = [bn[c] - gn[c] * db for c in range(3)]
+        i0, i1, i2 = gx - gp0, gy - gp1, gz - gp2  # the innovation
+        n0, n1, n2 = gp0 + k0 * i0, gp1 + k0 * i1, gp2 + k0 * i2
+        n = math.sqrt(n0 * n0 + n1 * n1 + n2 * n2) or 1.0
+        n0, n1, n2 = n0 / n, n1 / n, n2 / n
+        x0, x1, x2 = rp0 + k1 * i0, rp1 + k1 * i1, rp2 + k1 * i2
+        y0, y1, y2 = b0 + k2 * i0, b1 + k2 * i1, b2 + k2 * i2
+        dr = n0 * x0 + n1 * x1 + n2 * x2
+        db = n0 * y0 + n1 * y1 + n2 * y2
+        self._g = [n0, n1, n2]
+        self._r = [x0 - n0 * dr, x1 - n1 * dr, x2 - n2 * dr]
+        self._b = [y0 - n0 * db, y1 - n1 * db, y2 - n2 * db]
         self._t = t_s
         return True
 
-    def _correct_jerk(
-        self, h: float, meas: tuple[float, float, float], gp: list[float], rp: list[float]
-    ) -> None:
+    def _correct_jerk(self, h: float, meas: _Vec3, gp: _Vec3, rp: _Vec3) -> None:
         """The update of the four-state filter (``q_jerk > 0``) over ``h``: ``gp``, ``rp`` are
         the predicted bearing and rate without β̇'s part, which is added here."""
-        j0, b0 = self._j, self._b
+        j0, j1, j2 = self._j
+        b0, b1, b2 = self._b
         h2 = 0.5 * h * h
         h3 = h * h2 / 3.0
-        gp = [gp[c] + h3 * j0[c] for c in range(3)]
-        rp = [rp[c] + h2 * j0[c] for c in range(3)]
-        bp = [b0[c] + h * j0[c] for c in range(3)]
+        # per component as written once for c in 0..2 (unrolled: the same operations)
+        g0, g1, g2 = gp[0] + h3 * j0, gp[1] + h3 * j1, gp[2] + h3 * j2
+        r0, r1, r2 = rp[0] + h2 * j0, rp[1] + h2 * j1, rp[2] + h2 * j2
+        c0, c1, c2 = b0 + h * j0, b1 + h * j1, b2 + h * j2
         key = _pack(15, (*self._p4, h, self.q, self.q_bias, self.q_jerk, self.r))
         cov = _COV4.get(key)
         if cov is None:
             if len(_COV4) >= _MEMO_MAX:
                 _COV4.clear()
             cov = _COV4[key] = _cov4(self._p4, h, self.q, self.q_bias, self.q_jerk, self.r)
-        self._p4, kg = cov
-        inn = [meas[c] - gp[c] for c in range(3)]
-        gn = [gp[c] + kg[0] * inn[c] for c in range(3)]
-        n = math.sqrt(gn[0] * gn[0] + gn[1] * gn[1] + gn[2] * gn[2]) or 1.0
-        gn = [gn[0] / n, gn[1] / n, gn[2] / n]
-        out = []
-        for x, kk in ((rp, kg[1]), (bp, kg[2]), (j0, kg[3])):
-            xn = [x[c] + kk * inn[c] for c in range(3)]
-            d = gn[0] * xn[0] + gn[1] * xn[1] + gn[2] * xn[2]
-            out.append([xn[c] - gn[c] * d for c in range(3)])
-        self._g = gn
-        self._r, self._b, self._j = out
+        self._p4, (k0, k1, k2, k3) = cov
+        i0, i1, i2 = meas[0] - g0, meas[1] - g1, meas[2] - g2  # the innovation
+        n0, n1, n2 = g0 + k0 * i0, g1 + k0 * i1, g2 + k0 * i2
+        n = math.sqrt(n0 * n0 + n1 * n1 + n2 * n2) or 1.0
+        n0, n1, n2 = n0 / n, n1 / n, n2 / n
+        # rate, β and β̇ corrected, each kept in the tangent plane of the new bearing
+        x0, x1, x2 = r0 + k1 * i0, r1 + k1 * i1, r2 + k1 * i2
+        d = n0 * x0 + n1 * x1 + n2 * x2
+        self._r = [x0 - n0 * d, x1 - n1 * d, x2 - n2 * d]
+        x0, x1, x2 = c0 + k2 * i0, c1 + k2 * i1, c2 + k2 * i2
+        d = n0 * x0 + n1 * x1 + n2 * x2
+        self._b = [x0 - n0 * d, x1 - n1 * d, x2 - n2 * d]
+        x0, x1, x2 = j0 + k3 * i0, j1 + k3 * i1, j2 + k3 * i2
+        d = n0 * x0 + n1 * x1 + n2 * x2
+        self._j = [x0 - n0 * d, x1 - n1 * d, x2 - n2 * d]
+        self._g = [n0, n1, n2]
 
 
 _Vec3 = tuple[float, float, float]

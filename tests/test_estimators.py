@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from companion.estimators import (
+    EstimatorList,
     FiniteDifference,
     InputKalman,
     KalmanRate,
@@ -586,3 +587,51 @@ def test_input_kalman_jerk_state_matches_a_matrix_kalman_filter() -> None:
         np.testing.assert_allclose(ik.bearing, x[:, 0], atol=1e-9)
         np.testing.assert_allclose(ik.rate, x[:, 1], atol=1e-9)
         np.testing.assert_allclose(ik.accel, x[:, 2], atol=1e-9)
+
+
+@pytest.mark.parametrize("q_jerk", [0.0, 5.9])
+def test_input_kalman_memo_gives_the_bits_computed_afresh(
+    q_jerk: float, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The covariance and own-motion memos (shared by every InputKalman, keyed by bit
+    patterns) return exactly what the arithmetic gives: two followers with different noises,
+    lags and distances updated in turn, against the same run with the memos emptied before
+    every lookup. Irregular frames, a gap that restarts, missing samples, ±0 commands."""
+    import companion.estimators as est
+
+    def run() -> list[bytes]:
+        kw = [
+            dict(q=0.002, q_bias=0.01, tau_s=0.1, drag_per_s=0.3, lead_s=0.05, q_jerk=q_jerk),
+            dict(q=0.0013, q_bias=0.4, sigma=0.002, tau_s=0.25, input_delay_s=0.02, q_jerk=q_jerk),
+        ]
+        groups = [
+            EstimatorList(
+                [lambda k=k, d=d: InputKalman(**k, distance_m=d) for d in (1.5, 3.0, None)]
+            )
+            for k in kw
+        ]
+        rng = np.random.default_rng(3)
+        out: list[bytes] = []
+        t = 1.0
+        for step in range(300):
+            t += (0.02, 0.02, 0.013, 0.041, 1.5 if step == 150 else 0.02)[step % 5]
+            for gi, grp in enumerate(groups):
+                g = rng.normal(size=(3, 3))
+                g /= np.linalg.norm(g, axis=1)[:, None]
+                idx = None if step % 7 else np.array([0, 2], dtype=np.intp)
+                grp.update_many(t, g if idx is None else g[idx], idx)
+                out += [grp.bearings.tobytes(), grp.rates.tobytes()]
+                u = rng.normal(size=3) if step % 4 else (-1.0) ** gi * np.zeros(3)
+                grp.known_input_many(t, np.tile(u, (3, 1)))
+                out += [grp.rates.tobytes()]
+        return out
+
+    class Forgetful(dict[bytes, object]):
+        def get(self, key: object, default: object = None) -> object:
+            return None
+
+    memoised = run()
+    assert est._COV4 if q_jerk else est._COV3  # the memo was used
+    for name in ("_MOTION", "_COV3", "_COV4"):  # every lookup misses: computed afresh
+        monkeypatch.setattr(est, name, Forgetful())
+    assert run() == memoised
