@@ -736,8 +736,11 @@ class CompanionCore:
         if sp is not None and self.cfg.drive == "event" and self._answered != t_s:
             sp = None  # no setpoint answered this frame
         rates = {}
-        if self.follower is not None:
-            rates = {j: e.rate for j, e in self.follower.estimators.items() if e.t_s == t_s}
+        if self.follower is not None:  # the estimates of the neighbours sampled in this frame
+            est = self.follower.group.estimators
+            rows, times = est.rates, est.times.tolist()
+            nb = self.follower.neighbours
+            rates = {j: rows[i] for i, j in enumerate(nb) if times[i] == t_s}
         self.record.append(
             t_s,
             int(self.session.phase),
