@@ -259,6 +259,7 @@ class STAController(_OneAgentUpdate):
     def __init__(self, gains: Gains, limits: Limits, n_agents: int = 1) -> None:
         self.gains = gains
         self.k0, self.k1, self.k2 = gains.per_axis()
+        self._k = (self.k0.tolist(), self.k1.tolist(), self.k2.tolist())
         self.limits = limits
         self.n_agents = int(n_agents)
         self.reset()
@@ -284,6 +285,10 @@ class STAController(_OneAgentUpdate):
     ) -> BatchOutput:
         e, eps = _rows(e, eps, self.n_agents)
         n = self.n_agents
+        if n == 1 and active is None:
+            one = self._update_one(t_s, e, eps)
+            if one is not None:
+                return one
         ok: NDArray[np.bool_] | None = None  # None: every row runs the law
         if active is None and math.isfinite(t_s) and _finite(e, eps):
             s = eps + self.k0 * e
@@ -322,6 +327,65 @@ class STAController(_OneAgentUpdate):
         if ok is None:
             ok = _ones(n)
         return BatchOutput(t_s, u, raw, sat, ok, s=s, nu=nu)
+
+    def _update_one(self, t_s: float, e: FloatArray, eps: FloatArray) -> BatchOutput | None:
+        """``update_batch`` for one agent with finite input and output, in scalar arithmetic
+        (a companion's every frame): the array path's operations, element by element in the
+        same order (numpy's ``sign`` gives +0.0 for ±0; the clamp's norm sums x², y², z² in
+        that order; the horizontal norm is numpy's ``hypot``); None, with nothing changed,
+        for anything else (the array path then handles it)."""
+        if not math.isfinite(t_s):
+            return None
+        (e0, e1, e2), (p0, p1, p2) = e[0].tolist(), eps[0].tolist()
+        if not math.isfinite(e0 + e1 + e2 + p0 + p1 + p2):
+            return None  # a non-finite element, or a sum that overflows: the array path
+        (k00, k01, k02), (k10, k11, k12), (k20, k21, k22) = self._k
+        s0, s1, s2 = p0 + k00 * e0, p1 + k01 * e1, p2 + k02 * e2
+        g0 = 1.0 if s0 > 0 else -1.0 if s0 < 0 else 0.0  # s finite (checked below): no NaN
+        g1 = 1.0 if s1 > 0 else -1.0 if s1 < 0 else 0.0
+        g2 = 1.0 if s2 > 0 else -1.0 if s2 < 0 else 0.0
+        t_prev = self._t_prev
+        nu = self._nu
+        n0, n1, n2 = nu[0].tolist()
+        tp = float(t_prev[0])
+        adv = tp < t_s  # NaN (no update yet): False
+        if adv:
+            dt = t_s - tp
+            n0, n1, n2 = n0 - k20 * g0 * dt, n1 - k21 * g1 * dt, n2 - k22 * g2 * dt
+        r0 = n0 - k10 * math.sqrt(abs(s0)) * g0
+        r1 = n1 - k11 * math.sqrt(abs(s1)) * g1
+        r2 = n2 - k12 * math.sqrt(abs(s2)) * g2
+        if not math.isfinite(s0 + s1 + s2 + r0 + r1 + r2):
+            return None
+        # the clamp (_clamp_rows on a finite row)
+        lim = self.limits
+        u0, u1, u2 = r0, r1, r2
+        h_max = lim.horizontal_max_m_s2
+        h = float(np.hypot(u0, u1))
+        tilt = h > h_max
+        if tilt:
+            f = h_max / h
+            u0, u1 = u0 * f, u1 * f
+        a_max = lim.accel_max_m_s2
+        nrm = math.sqrt(u0 * u0 + u1 * u1 + u2 * u2)
+        big = nrm > a_max
+        if big:
+            f = a_max / nrm
+            u0, u1, u2 = u0 * f, u1 * f, u2 * f
+        if adv:
+            nu = np.array([[n0, n1, n2]])
+        nu.flags.writeable = False  # handed out (``BatchOutput.nu``): never written in place
+        self._nu = nu
+        self._t_prev = np.fmax(t_prev, t_s)  # fmax(NaN, t) = t
+        return BatchOutput(
+            t_s,
+            np.array([[u0, u1, u2]]),
+            np.array([[r0, r1, r2]]),
+            np.array([tilt or big]),
+            _ones(1),
+            s=np.array([[s0, s1, s2]]),
+            nu=nu,
+        )
 
 
 class PDController(_OneAgentUpdate):

@@ -212,3 +212,43 @@ def test_leader_velocity_setpoints_are_clamped_in_norm() -> None:
     v, clamped = clamp_velocity(np.array([np.nan, 0.0, 0.0]), lim)
     assert clamped
     np.testing.assert_array_equal(v, np.zeros(3))
+
+
+def test_sta_one_agent_scalar_path_gives_the_array_paths_bits() -> None:
+    """A companion's STA (one agent) runs in scalar arithmetic; it must give exactly the bits
+    of the array law: random gains, limits (tilt and norm clamps active), irregular, repeated
+    and backwards times, ±0, and non-finite inputs (which the array path takes)."""
+
+    class ArrayPath(STAController):
+        def _update_one(self, *args: object) -> None:  # type: ignore[override]
+            return None
+
+    rng = np.random.default_rng(7)
+
+    def bits(x: object) -> bytes | None:
+        return None if x is None else np.asarray(x).tobytes()
+
+    for _ in range(300):
+        gains = Gains(AxisGains(*rng.uniform(0.01, 3, 3)), AxisGains(*rng.uniform(0.01, 3, 3)))
+        limits = Limits(
+            accel_max_m_s2=float(rng.choice([6.0, 0.5, 100.0])),
+            tilt_max_deg=float(rng.choice([35.0, 5.0, 80.0])),
+        )
+        fast, ref = STAController(gains, limits), ArrayPath(gains, limits)
+        t = float(rng.uniform(0, 5))
+        for _ in range(30):
+            t += float(rng.choice([0.02, 0.02, 0.013, 0.0, -0.01, 0.5]))
+            scale = 10.0 ** rng.integers(-6, 3)
+            e, eps = rng.normal(size=(1, 3)) * scale, rng.normal(size=(1, 3)) * scale
+            r = rng.random()
+            if r < 0.1:
+                e[0, rng.integers(3)], eps[0, rng.integers(3)] = 0.0, -0.0
+            elif r < 0.12:
+                e[0, 0] = np.inf
+            elif r < 0.14:
+                e[0, 2] = eps[0, 2] = 1e308  # finite, but s overflows
+            with np.errstate(all="ignore"):
+                a, b = fast.update_batch(t, e, eps), ref.update_batch(t, e, eps)
+            for f in ("accel_m_s2", "raw_m_s2", "saturated", "ok", "s", "nu"):
+                assert bits(getattr(a, f)) == bits(getattr(b, f)), f
+            assert bits(fast._nu) == bits(ref._nu) and bits(fast._t_prev) == bits(ref._t_prev)
