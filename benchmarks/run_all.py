@@ -28,6 +28,7 @@ def main() -> int:
         ("bench_lab.py",),
         ("bench_shim.py",),
         ("bench_companion.py",),
+        ("bench_core_frame.py",),
         ("bench_security.py",),
     ]
     if not args.skip_demo:
