@@ -116,7 +116,9 @@ def test_record_is_flushed_on_signal(
         )
         assert att is not None, "the shim's sim time did not reach 0.5 s"
         proc.send_signal(sig)
-        _, err = proc.communicate(timeout=10.0)
+        # what is asserted is the flush, not its speed: under a load of two lockstep fleets
+        # beside it, SIGINT's shutdown once took more than 10 s
+        _, err = proc.communicate(timeout=30.0)
     finally:
         sock.close()
         if proc.poll() is None:
