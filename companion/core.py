@@ -738,7 +738,10 @@ class CompanionCore:
         rates = {}
         if self.follower is not None:  # the estimates of the neighbours sampled in this frame
             est = self.follower.group.estimators
-            rows, times = est.rates, est.times.tolist()
+            # the rates the command read (a second prediction after the new command would cost
+            # an input-aware filter its work again and record what no command used)
+            rows = step.rates if step is not None and step.rates is not None else est.rates
+            times = est.times.tolist()
             nb = self.follower.neighbours
             rates = {j: rows[i] for i, j in enumerate(nb) if times[i] == t_s}
         self.record.append(

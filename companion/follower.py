@@ -50,6 +50,9 @@ class FollowerStep:
     healthy: bool
     stale: tuple[int, ...]  # neighbour ids without a fresh sample
     rejected: tuple[int, ...]  # neighbour samples refused by their estimator in this frame
+    # the neighbours' rate estimates the command read (rows in ``neighbours`` order): what the
+    # flight record keeps, so it needs no second prediction after the new command
+    rates: FloatArray | None = None
 
     @property
     def accel_m_s2(self) -> FloatArray:
@@ -67,6 +70,7 @@ class GroupStep:
     eps: FloatArray
     healthy: BoolArray
     stale: BoolArray
+    rates: FloatArray | None = None  # the edges' rate estimates the command read (raw)
 
     @property
     def accel_m_s2(self) -> FloatArray:
@@ -169,7 +173,7 @@ class FollowerGroup:
         late = np.isnan(times) if math.isnan(t_s) else ~(t_s - times <= self.stale_after_s)
         stale: BoolArray = late
         diff = est.bearings - self.g_star
-        rates = est.rates
+        rates = raw_rates = est.rates
         any_stale = bool(_any(stale))
         if any_stale:  # a stale edge counts as at its desired bearing, at rest
             diff = np.where(stale[:, None], 0.0, diff)
@@ -184,7 +188,7 @@ class FollowerGroup:
         eps = -np.add.reduceat(rates, self.starts, axis=0)
         out = self.controller.update_batch(t_s, e, eps, healthy if any_stale else None)
         self.note_command(t_s, out.accel_m_s2)
-        return GroupStep(t_s, out, e, eps, healthy, stale)
+        return GroupStep(t_s, out, e, eps, healthy, stale, raw_rates)
 
 
 class BearingFollower:
@@ -292,8 +296,8 @@ class BearingFollower:
             )
             zero = np.zeros(3)
             out = ControlOutput(t_s, zero, zero, False)
-            return FollowerStep(t_s, out, e, eps, False, stale, rejected)
-        return FollowerStep(t_s, step.output.row(0), e, eps, True, (), rejected)
+            return FollowerStep(t_s, out, e, eps, False, stale, rejected, step.rates)
+        return FollowerStep(t_s, step.output.row(0), e, eps, True, (), rejected, step.rates)
 
     def update(self, t_s: float, bearings: Mapping[int, FloatArray]) -> FollowerStep:
         """``observe`` a frame, then ``command`` at its time (the event-driven drive)."""

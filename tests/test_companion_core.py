@@ -330,6 +330,27 @@ def test_record_has_the_contract_columns(sc: Scenario, tmp_path: Path) -> None:
     np.testing.assert_allclose(np.linalg.norm(cols["bearings"][-1], axis=1), 1.0, atol=1e-9)
 
 
+def test_the_record_keeps_the_rates_the_command_used() -> None:
+    """``rates`` in the record are the estimates the command read, so ``eps = −Σ_j w_j ġ_j``
+    holds row by row, also for ``input_kalman`` with a lead (paper10-camera), whose prediction
+    changes once the new command is noted (recorded after it, the rates were up to 0.005 off)."""
+    sc = load_scenario(ROOT / "configs" / "paper10-camera.yaml")
+    p = Pair(sc, 3)
+    p.run(10.0, until=lambda: p.core.session.phase is Phase.READY)
+    p.command("start", t0_s=p.t + 0.2)
+    p.run(3.0)
+    cols = p.core.record.arrays()
+    nb = list(cols["neighbours"])
+    leaders = {a.id for a in sc.agents if a.role == "leader"}
+    w = np.array([sc.controller.leader_weight if j in leaders else 1.0 for j in nb])
+    f = (cols["phase"] == int(Phase.FORMATION)) & cols["healthy"]
+    f &= np.isfinite(cols["rates"]).all(axis=(1, 2)) & np.isfinite(cols["eps"]).all(axis=1)
+    assert f.sum() >= 100 and w.max() > 1.0  # a weighted leader edge is among them
+    want = -(cols["rates"][f] * w[None, :, None]).sum(axis=1)
+    np.testing.assert_allclose(cols["eps"][f], want, rtol=1e-12, atol=1e-15)
+    assert np.abs(cols["eps"][f]).max() > 1e-3  # the vehicle moved: the rates are not all 0
+
+
 def test_periodic_drive_stamps_setpoints_with_the_synced_autopilot_clock(sc: Scenario) -> None:
     cfg = companion_config(sc, 3, drive="periodic", clock="sim")
     p = Pair(sc, 3, cfg)
