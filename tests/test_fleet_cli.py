@@ -102,3 +102,20 @@ def test_unconverged_lab_run_says_did_not_converge(capsys: pytest.CaptureFixture
     assert "at - s" not in out
     assert main(["lab", str(SMALL5), "--quiet"]) == 0
     assert "STA: converged (e_m < 0.01) at 5.3" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    ("args", "why"),
+    [
+        (["--realtime", "--start-at", "5"], "only in lockstep"),
+        (["--start-at", "-1"], "must be a sim time >= 0 s"),
+        (["--start-at", "nan"], "must be a sim time >= 0 s"),
+    ],
+)
+def test_start_at_is_a_lockstep_sim_time(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], args: list[str], why: str
+) -> None:
+    rc = main(["run", str(SMALL5), *args, "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert rc == 2 and f"--start-at: {why}" in err, err
+    assert not (tmp_path / "o" / "logs").exists()  # refused before anything started
