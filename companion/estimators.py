@@ -36,7 +36,7 @@ import functools
 import math
 import struct
 from collections.abc import Callable, Mapping, Sequence
-from typing import Any, Protocol
+from typing import Any, Protocol, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -594,10 +594,10 @@ class InputKalman:
         key = _pack(len(args), args)
         hit = _MOTION.get(key)
         if hit is None:
-            if len(_MOTION) >= _MEMO_MAX:
-                _MOTION.clear()
-            hit = _MOTION[key] = _integrate(
-                self._inputs, self._a, self._vu, t0, t1, self.tau_s, self.drag_per_s
+            hit = _remember(
+                _MOTION,
+                key,
+                _integrate(self._inputs, self._a, self._vu, t0, t1, self.tau_s, self.drag_per_s),
             )
         return hit
 
@@ -690,9 +690,7 @@ class InputKalman:
         key = _pack(10, (*self._p, h, self.q, self.q_bias, self.r))
         cov = _COV3.get(key)
         if cov is None:
-            if len(_COV3) >= _MEMO_MAX:
-                _COV3.clear()
-            cov = _COV3[key] = _cov3(self._p, h, self.q, self.q_bias, self.r)
+            cov = _remember(_COV3, key, _cov3(self._p, h, self.q, self.q_bias, self.r))
         self._p, (k0, k1, k2) = cov
         i0, i1, i2 = gx - gp0, gy - gp1, gz - gp2  # the innovation
         n0, n1, n2 = gp0 + k0 * i0, gp1 + k0 * i1, gp2 + k0 * i2
@@ -722,9 +720,8 @@ class InputKalman:
         key = _pack(15, (*self._p4, h, self.q, self.q_bias, self.q_jerk, self.r))
         cov = _COV4.get(key)
         if cov is None:
-            if len(_COV4) >= _MEMO_MAX:
-                _COV4.clear()
-            cov = _COV4[key] = _cov4(self._p4, h, self.q, self.q_bias, self.q_jerk, self.r)
+            cov4 = _cov4(self._p4, h, self.q, self.q_bias, self.q_jerk, self.r)
+            cov = _remember(_COV4, key, cov4)
         self._p4, (k0, k1, k2, k3) = cov
         i0, i1, i2 = meas[0] - g0, meas[1] - g1, meas[2] - g2  # the innovation
         n0, n1, n2 = g0 + k0 * i0, g1 + k0 * i1, g2 + k0 * i2
@@ -751,6 +748,18 @@ _MOTION: dict[bytes, _Motion] = {}
 _COV3: dict[bytes, tuple[tuple[float, ...], tuple[float, float, float]]] = {}
 _COV4: dict[bytes, tuple[tuple[float, ...], tuple[float, ...]]] = {}
 _PACKERS: dict[int, Callable[..., bytes]] = {}
+
+
+_T = TypeVar("_T")
+
+
+def _remember(memo: dict[bytes, _T], key: bytes, value: _T) -> _T:
+    """Store ``value`` under ``key`` in one of the memos, which are emptied when full (the
+    entries that repeat are those of the current frame)."""
+    if len(memo) >= _MEMO_MAX:
+        memo.clear()
+    memo[key] = value
+    return value
 
 
 def _pack(n: int, args: tuple[float, ...]) -> bytes:

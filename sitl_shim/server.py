@@ -245,6 +245,17 @@ class MqttPublisher:
             backoff_s = min(2.0, backoff_s * 2)
 
 
+@dataclass(frozen=True)
+class _Pipe:
+    """A pipelined hold: the held tick, the event every vehicle steps to on its own, per tick
+    (``now_s``, the step's ``dt_s`` or None), and the step counter at ``to_tick``."""
+
+    from_tick: int
+    to_tick: int
+    steps: tuple[tuple[float, float | None], ...]
+    unstepped_after: int
+
+
 class Shim:
     """A running world. ``await Shim(world, options).run(stop)``; ``ready`` is set once every
     socket is bound. Read-only views (``t_s``, ``vehicles``, ``clock``) are for tests."""
@@ -321,9 +332,9 @@ class Shim:
         self._write_task: asyncio.Task[None] | None = None
         self._last_overrun_log = -1e9
         self._last_hb_wall: dict[int, float] = {}
-        # pipelined lockstep (``ShimOptions.pipeline``): the held tick, where every vehicle steps
-        # to on its own, the step counter at the held tick, and who is there already
-        self._pipe: tuple[int, int, int] | None = None  # (from_tick, to_tick, unstepped0)
+        # pipelined lockstep (``ShimOptions.pipeline``): the ticks every vehicle steps through on
+        # its own while the gate holds, and who is through already
+        self._pipe: _Pipe | None = None
         self._ahead: set[int] = set()
 
     # -- views ------------------------------------------------------------------------------
@@ -433,7 +444,7 @@ class Shim:
         def handle(msg: Any, addr: tuple[str, int]) -> list[Any]:
             pipe = self._pipe
             # a vehicle already stepped ahead of the held tick lives at its own time
-            now_s = pipe[1] / 1000.0 if pipe is not None and vid in self._ahead else self.clock.t_s
+            now_s = pipe.to_tick / 1000.0 if pipe is not None and vid in self._ahead else self.t_s
             replies = vehicle.handle(msg, now_s)
             gate = self.clock.gate
             if gate is not None and vid in self._gate_waiting:
@@ -628,7 +639,16 @@ class Shim:
         to_tick = min(nxt)
         if to_tick <= tick:
             return
-        self._pipe = (tick, to_tick, self._unstepped_ticks)
+        # the step rule of ``_physics_step``, worked out once for every vehicle of the hold
+        steps: list[tuple[float, float | None]] = []  # (now_s, dt_s of a step or None) per tick
+        unstepped = self._unstepped_ticks
+        for tick1 in range(tick + 1, to_tick + 1):
+            unstepped += 1
+            dt_s = None
+            if self._steps_at(tick1, unstepped):
+                dt_s, unstepped = unstepped * PHYSICS_DT_S, 0
+            steps.append((tick1 / 1000.0, dt_s))
+        self._pipe = _Pipe(tick, to_tick, tuple(steps), unstepped)
         self._ahead = set()
         for vid in self.ids:
             if vid not in missing:
@@ -638,38 +658,37 @@ class Shim:
         """Vehicle ``vid`` through the pipelined ticks: exactly what ``_physics_step`` does to
         it tick by tick (the same steps, the same telemetry at the same sim times)."""
         assert self._pipe is not None
-        from_tick, to_tick, unstepped = self._pipe
-        v, ep = self.vehicles[vid], self.endpoints[vid]
-        tps, frame_tick = self._ticks_per_step, self._next_frame_tick
-        for tick1 in range(from_tick + 1, to_tick + 1):
-            now_s = tick1 / 1000.0
-            unstepped += 1
-            if unstepped >= tps or tick1 >= frame_tick:
-                v.step(now_s, unstepped * PHYSICS_DT_S)
-                unstepped = 0
-            msgs = v.telemetry_due(now_s)
-            if msgs:
-                ep.send(msgs)
-                if any(isinstance(m, mavlink.MAVLink_heartbeat_message) for m in msgs):
-                    self._last_hb_wall[vid] = time.monotonic()
+        v = self.vehicles[vid]
+        for now_s, dt_s in self._pipe.steps:
+            if dt_s is not None:
+                v.step(now_s, dt_s)
+            self._send_telemetry(vid, v.telemetry_due(now_s))
         self._ahead.add(vid)
 
     def _end_pipe(self) -> None:
         """The gate opened (every answer in, or its timeout): the rest step too, and the sim
         clock moves to the event the pipeline ran to."""
-        assert self._pipe is not None
-        from_tick, to_tick, unstepped = self._pipe
+        pipe = self._pipe
+        assert pipe is not None
         for vid in self.ids:
             if vid not in self._ahead:
                 self._step_ahead(vid)
-        for tick1 in range(from_tick + 1, to_tick + 1):  # the step counter, as each vehicle's
-            unstepped += 1
-            if unstepped >= self._ticks_per_step or tick1 >= self._next_frame_tick:
-                unstepped = 0
-        self._unstepped_ticks = unstepped
-        self.clock.advance(to_tick - from_tick)
+        self._unstepped_ticks = pipe.unstepped_after
+        self.clock.advance(pipe.to_tick - pipe.from_tick)
         self._pipe = None
         self._ahead = set()
+
+    def _steps_at(self, tick1: int, unstepped: int) -> bool:
+        """Whether the vehicles step at ``tick1`` with ``unstepped`` ticks since their last step:
+        every ``physics_hz`` period, and always at a sensor frame's tick."""
+        return unstepped >= self._ticks_per_step or tick1 >= self._next_frame_tick
+
+    def _send_telemetry(self, vid: int, msgs: list[Any]) -> None:
+        if msgs:
+            self.endpoints[vid].send(msgs)
+            # by type: HIGHRES_IMU's field ``id`` (0) would pass for a heartbeat's msg id
+            if any(isinstance(m, mavlink.MAVLink_heartbeat_message) for m in msgs):
+                self._last_hb_wall[vid] = time.monotonic()
 
     def _physics_step(self) -> None:
         """One 1 ms tick. Vehicles step every ``physics_hz`` period and always at the tick of a
@@ -677,19 +696,14 @@ class Shim:
         tick1 = self.clock.tick + 1
         now_s = tick1 / 1000.0
         self._unstepped_ticks += 1
-        if self._unstepped_ticks >= self._ticks_per_step or tick1 >= self._next_frame_tick:
+        if self._steps_at(tick1, self._unstepped_ticks):
             dt_s = self._unstepped_ticks * PHYSICS_DT_S
             self._unstepped_ticks = 0
             for v in self.vehicles.values():
                 v.step(now_s, dt_s)
         self.clock.advance(1)
         for i, v in self.vehicles.items():
-            msgs = v.telemetry_due(now_s)
-            if msgs:
-                self.endpoints[i].send(msgs)
-                # by type: HIGHRES_IMU's field ``id`` (0) would pass for a heartbeat's msg id
-                if any(isinstance(m, mavlink.MAVLink_heartbeat_message) for m in msgs):
-                    self._last_hb_wall[i] = time.monotonic()
+            self._send_telemetry(i, v.telemetry_due(now_s))
 
     def _status(self, snaps: Mapping[int, Any]) -> bytes:
         doc = {
