@@ -166,7 +166,38 @@ class EkfEstimateNoise(Spec):
         return self.model_dump(exclude={"kind"})
 
 
-EstimateNoise = Annotated[NoEstimateNoise | EkfEstimateNoise, Field(discriminator="kind")]
+class InsEstimateNoise(Spec):
+    """Reported position/velocity carry the error of a GPS-aided inertial estimate, as PX4's
+    EKF2 makes it (``sitl_shim.estimate.InsEstimate``), seeded per vehicle: per ENU axis the
+    estimator dead-reckons what its inertial prediction gets wrong and fuses a simulated GPS
+    fix every 1/gps_hz s with the steady-state gain of a filter that assumes ``filter_*``.
+    What it gets wrong: with ``px4_sih`` dynamics the acceleration its attitude errors give the
+    vehicle (so a drift they cause is not in the estimate until the GPS shows it, and the
+    position loop, closed on the estimate, cannot hold it), the accelerometer's white noise and
+    an accelerometer-bias error. Unlike ``ekf`` the error thus depends on the vehicle. Defaults:
+    PX4 v1.16 SIH's sensors (docs/px4-observations.md (n)) and EKF2's own noise settings;
+    ``configs/conditions/px4-sih-ekf-profile.yaml`` fits what is not known."""
+
+    kind: Literal["ins"] = "ins"
+    gps_hz: Pos = 8.0  # [Hz] fix rate (SIH's simulated GPS)
+    gps_pos_sd_m: NonNegVec3 = (0.135, 0.2, 0.5)  # [m; E, N, U] its white position noise
+    gps_vel_sd_m_s: NonNegVec3 = (0.077, 0.06, 0.158)  # [m/s] its white velocity noise
+    imu_vrw_m_s: NonNegVec3 = (0.1075, 0.032, 0.0885)  # [m/s per √s] accelerometer noise
+    #   (SIH: sd 1.7 / 0.5 / 1.4 m/s² per sample at 250 Hz, body y / x / z at heading north)
+    acc_error_sd_m_s2: NonNegVec3 = (0.0, 0.0, 0.0)  # [m/s²] accelerometer-bias estimate error
+    acc_error_tau_s: PosVec3 = (1.0, 1.0, 1.0)  # [s] its 1/e time
+    filter_acc_noise_m_s2: PosVec3 = (1.0, 1.0, 1.0)  # [m/s²] assumed (EKF2_ACC_NOISE)
+    filter_pos_noise_m: PosVec3 = (0.9, 0.9, 0.9)  # [m] assumed fix noise (SIH's eph 0.9 m)
+    filter_vel_noise_m_s: PosVec3 = (0.4, 0.4, 0.4)  # [m/s] assumed (SIH's speed accuracy)
+    output_tau_s: Pos = 0.25  # [s] the reported estimate follows the filter's (EKF2_TAU_POS)
+
+    def params(self) -> dict[str, Any]:
+        return self.model_dump(exclude={"kind"})
+
+
+EstimateNoise = Annotated[
+    NoEstimateNoise | EkfEstimateNoise | InsEstimateNoise, Field(discriminator="kind")
+]
 
 
 class AutopilotClocks(Spec):
@@ -603,7 +634,11 @@ KINDS: dict[str, dict[str, type[Spec]]] = {
         "quadrotor": QuadrotorDynamics,
         "px4_sih": Px4SihDynamics,
     },
-    "estimate_noise": {"none": NoEstimateNoise, "ekf": EkfEstimateNoise},
+    "estimate_noise": {
+        "none": NoEstimateNoise,
+        "ekf": EkfEstimateNoise,
+        "ins": InsEstimateNoise,
+    },
     "estimator": {
         "fd": FdEstimator,
         "levant": LevantEstimator,

@@ -131,7 +131,9 @@ class EstimateError:
         )
         self.vel = GaussMarkov(params.vel_sd_m_s, params.vel_tau_s, rng, order=2)
 
-    def step(self, dt_s: float) -> None:
+    def step(self, dt_s: float, missed_acc_enu_m_s2: Sequence[float] = (0.0, 0.0, 0.0)) -> None:
+        """Advance by ``dt_s`` (the error is independent of the vehicle: ``missed_acc_enu_m_s2``
+        is ignored; see ``InsEstimate`` for an error that is not)."""
         self.pos.step(dt_s)
         self.vel.step(dt_s)
 
@@ -142,3 +144,162 @@ class EstimateError:
     @property
     def vel_enu_m_s(self) -> FloatArray:
         return self.vel.value
+
+
+def steady_state_gain(
+    acc_noise_m_s2: float,
+    pos_noise_m: float,
+    vel_noise_m_s: float,
+    meas_dt_s: float,
+    pred_dt_s: float = 0.01,
+) -> tuple[float, float, float, float]:
+    """The steady-state Kalman gain ``(k_pp, k_pv, k_vp, k_vv)`` of a one-axis position and
+    velocity filter that predicts every ``pred_dt_s`` with white acceleration noise of sd
+    ``acc_noise_m_s2`` (EKF2_ACC_NOISE's meaning: velocity variance (σ·dt)² per prediction)
+    and fuses a position and a velocity measurement of sd ``pos_noise_m`` / ``vel_noise_m_s``
+    every ``meas_dt_s``: correction = K · (estimate − measurement),
+    K = [[k_pp, k_pv], [k_vp, k_vv]]."""
+    n = max(1, round(meas_dt_s / pred_dt_s))
+    # the n predictions between two fixes at once: F^n, and Σ_j F^j Q F^jᵀ (j = 0 … n−1)
+    f = np.array([[1.0, n * pred_dt_s], [0.0, 1.0]])
+    s1, s2 = n * (n - 1) / 2, (n - 1) * n * (2 * n - 1) / 6
+    q = (acc_noise_m_s2 * pred_dt_s) ** 2 * np.array(
+        [[pred_dt_s**2 * s2, pred_dt_s * s1], [pred_dt_s * s1, float(n)]]
+    )
+    r = np.diag([pos_noise_m**2, vel_noise_m_s**2])
+    p = np.diag([pos_noise_m**2, vel_noise_m_s**2])
+    k = np.zeros((2, 2))
+    for _ in range(10000):
+        p = f @ p @ f.T + q
+        k_new = p @ np.linalg.inv(p + r)
+        p = (np.eye(2) - k_new) @ p
+        done = np.allclose(k_new, k, rtol=1e-10, atol=1e-14)
+        k = k_new
+        if done:
+            break
+    return float(k[0, 0]), float(k[0, 1]), float(k[1, 0]), float(k[1, 1])
+
+
+@dataclass(frozen=True)
+class InsEstimateParams:
+    """A GPS-aided inertial estimate's error (the scenario's ``estimate_noise: {kind: ins}``,
+    ``formation.schema.InsEstimateNoise``, documents every field), ENU per axis."""
+
+    gps_hz: float = 8.0
+    gps_pos_sd_m: tuple[float, float, float] = (0.135, 0.2, 0.5)
+    gps_vel_sd_m_s: tuple[float, float, float] = (0.077, 0.06, 0.158)
+    imu_vrw_m_s: tuple[float, float, float] = (0.1075, 0.032, 0.0885)
+    acc_error_sd_m_s2: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    acc_error_tau_s: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    filter_acc_noise_m_s2: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    filter_pos_noise_m: tuple[float, float, float] = (0.9, 0.9, 0.9)
+    filter_vel_noise_m_s: tuple[float, float, float] = (0.4, 0.4, 0.4)
+    output_tau_s: float = 0.25
+
+
+class InsEstimate:
+    """The error (estimate − truth, ENU) of a GPS-aided inertial estimate, seeded per vehicle.
+
+    Per axis it dead-reckons what the estimator's inertial prediction gets wrong, then fuses a
+    simulated GPS fix (truth + white noise) every 1/gps_hz s of its own time with a steady-state
+    Kalman gain (``steady_state_gain`` of the filter's assumed noises):
+
+    - ``missed``: the acceleration the vehicle really had minus the one the estimator believes,
+      passed in per step (``px4_sih``: what its attitude errors do to the thrust, which the
+      accelerometer cannot tell apart: ``Px4SihModel.missed_acc_enu_m_s2``);
+    - the accelerometer's white noise (``imu_vrw_m_s``: velocity random walk, m/s per √s);
+    - an accelerometer-bias estimate error (Gauss–Markov, ``acc_error_*``).
+
+    So a true motion the estimator misses shows in the estimate only as the GPS corrects it,
+    and the position loop, closed on the estimate, does not see it meanwhile: PX4's truth then
+    wanders further from a held point than its estimate does (their errors anti-correlate),
+    which an error process independent of the vehicle cannot give. What it reports is EKF2's
+    output predictor: the same inertial prediction, pulled towards the filter's corrected
+    state with the time constant ``output_tau_s`` (EKF2_TAU_POS / EKF2_TAU_VEL, 0.25 s), so
+    the fixes do not make it jump. Starts at zero error (a converged filter). Predictions are
+    accumulated to ``MIN_STEP_S``."""
+
+    def __init__(self, params: InsEstimateParams, rng: np.random.Generator) -> None:
+        self.params = params
+        p = params
+        if not (math.isfinite(p.gps_hz) and p.gps_hz > 0):
+            raise ValueError(f"InsEstimate: gps_hz > 0, got {p.gps_hz!r}")
+        if not (math.isfinite(p.output_tau_s) and p.output_tau_s > 0):
+            raise ValueError(f"InsEstimate: output_tau_s > 0, got {p.output_tau_s!r}")
+        self._gps_dt = 1.0 / p.gps_hz
+        self._k = [
+            steady_state_gain(
+                p.filter_acc_noise_m_s2[i],
+                p.filter_pos_noise_m[i],
+                p.filter_vel_noise_m_s[i],
+                self._gps_dt,
+            )
+            for i in range(3)
+        ]
+        self._rng = rng
+        self.acc_error = GaussMarkov(p.acc_error_sd_m_s2, p.acc_error_tau_s, rng)
+        self._vrw = [float(x) for x in p.imu_vrw_m_s]
+        self._gp = [float(x) for x in p.gps_pos_sd_m]
+        self._gv = [float(x) for x in p.gps_vel_sd_m_s]
+        self._ep = [0.0, 0.0, 0.0]  # the filter's error (corrected at every fix)
+        self._ev = [0.0, 0.0, 0.0]
+        self._op = [0.0, 0.0, 0.0]  # the output predictor's: what is reported
+        self._ov = [0.0, 0.0, 0.0]
+        self._out_dt = math.nan
+        self._out_a = 0.0
+        self._acc_dt = [0.0, 0.0, 0.0]  # missed acceleration integrated over the pending time
+        self._pending_s = 0.0
+        self._t_s = 0.0
+        self._next_fix_s = self._gps_dt
+        self._w = np.empty((0, 9))
+        self._wi = 0
+        self.pos_enu_m = np.zeros(3)
+        self.vel_enu_m_s = np.zeros(3)
+
+    def _normals(self) -> list[float]:
+        if self._wi >= len(self._w):
+            self._w = self._rng.standard_normal((_BLOCK, 9))
+            self._wi = 0
+        w = self._w[self._wi].tolist()
+        self._wi += 1
+        return w
+
+    def step(self, dt_s: float, missed_acc_enu_m_s2: Sequence[float] = (0.0, 0.0, 0.0)) -> None:
+        """Advance by ``dt_s`` during which the vehicle's true acceleration differed from the
+        estimator's belief by ``−missed_acc_enu_m_s2`` (believed − true)."""
+        if dt_s <= 0 or not math.isfinite(dt_s):
+            return
+        for i in range(3):
+            self._acc_dt[i] += float(missed_acc_enu_m_s2[i]) * dt_s
+        self._pending_s += dt_s
+        if self._pending_s < MIN_STEP_S:
+            return
+        dt, self._pending_s = self._pending_s, 0.0
+        b = self.acc_error.step(dt).tolist()
+        w = self._normals()
+        sq = math.sqrt(dt)
+        ep, ev, op, ov = self._ep, self._ev, self._op, self._ov
+        if dt != self._out_dt:
+            self._out_dt, self._out_a = dt, 1.0 - math.exp(-dt / self.params.output_tau_s)
+        a = self._out_a
+        for i in range(3):
+            dv = self._acc_dt[i] + b[i] * dt + self._vrw[i] * sq * w[i]
+            ep[i] += (ev[i] + 0.5 * dv) * dt
+            ev[i] += dv
+            op[i] += (ov[i] + 0.5 * dv) * dt
+            ov[i] += dv
+            op[i] += a * (ep[i] - op[i])
+            ov[i] += a * (ev[i] - ov[i])
+            self._acc_dt[i] = 0.0
+        self._t_s += dt
+        while self._t_s >= self._next_fix_s - 1e-9:
+            self._next_fix_s += self._gps_dt
+            for i in range(3):
+                yp = ep[i] - self._gp[i] * w[3 + i]
+                yv = ev[i] - self._gv[i] * w[6 + i]
+                kpp, kpv, kvp, kvv = self._k[i]
+                ep[i] -= kpp * yp + kpv * yv
+                ev[i] -= kvp * yp + kvv * yv
+            w = self._normals()
+        self.pos_enu_m = np.array(op)
+        self.vel_enu_m_s = np.array(ov)

@@ -133,6 +133,9 @@ class Px4SihModel(QuadrotorModel):
         self._alpha_dt = math.nan
         self._alpha = np.zeros(3)
         self._alpha_l = (0.0, 0.0, 0.0)
+        #: believed − true thrust acceleration of the last step [ENU]: what the attitude errors
+        #: do, which the accelerometer cannot tell apart (``sitl_shim.estimate.InsEstimate``)
+        self.missed_acc_enu_m_s2 = (0.0, 0.0, 0.0)
 
     def true_accel_from_thrust(self, thrust_enu_m_s2: FloatArray) -> FloatArray:
         """What the commanded (estimated-frame) thrust acceleration does in the true frame:
@@ -155,6 +158,7 @@ class Px4SihModel(QuadrotorModel):
             self.thrust_acc_enu_m_s2 = self.cmd_acc_enu_m_s2.copy()
             a = self.cmd_acc_enu_m_s2 - p.drag_per_s * self.vel_enu_m_s
             true_thrust = self.thrust_acc_enu_m_s2
+            self.missed_acc_enu_m_s2 = (0.0, 0.0, 0.0)
         else:
             a_cmd = self._accel_setpoint(ref, dt_s, lim)
             self.cmd_acc_enu_m_s2 = np.array(a_cmd)
@@ -175,6 +179,7 @@ class Px4SihModel(QuadrotorModel):
             g0 = c * h0 - s * h1 - e0
             g1 = s * h0 + c * h1 - e1
             g2 = h2 + self.hover_bias_m_s2
+            self.missed_acc_enu_m_s2 = (h0 - g0, h1 - g1, 0.0)
             d0, d1, d2 = np.asarray(dist_enu_m_s2, dtype=float).tolist()
             p0, p1, p2 = self.pos_enu_m.tolist()
             u0, u1, u2 = self.vel_enu_m_s.tolist()

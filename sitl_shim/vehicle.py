@@ -20,9 +20,11 @@ vehicle of a shim shares the sim clock (``boot_s`` 0); like a real fleet's autop
 have booted ``boot_offset_s`` before the shim's t = 0 (``boot_s = −boot_offset_s``); a reboot
 restarts it from 0.
 
-Estimate: with ``estimate`` (``EstimateErrorParams``) the reported position and velocity
-(LOCAL_POSITION_NED, ODOMETRY, GLOBAL_POSITION_INT) are the truth plus a slowly varying
-EKF-like error (``sitl_shim.estimate``), and — as on PX4 — the autopilot's own position and
+Estimate: with ``estimate`` (``EstimateErrorParams``: an error process of its own;
+``InsEstimateParams``: a GPS-aided inertial estimate that misses what the ``px4_sih`` attitude
+errors do to the vehicle) the reported position and velocity (LOCAL_POSITION_NED, ODOMETRY,
+GLOBAL_POSITION_INT) are the truth plus a slowly varying EKF-like error
+(``sitl_shim.estimate``), and — as on PX4 — the autopilot's own position and
 velocity loops (OFFBOARD setpoints, Hold, takeoff, landing) run on that estimate, so the
 truth wanders by the error. ``snapshot()`` (the record, the bearing sensors) stays the truth.
 
@@ -59,7 +61,7 @@ from sitl_shim.commander import (
     transition,
 )
 from sitl_shim.disturbances import Disturbance
-from sitl_shim.estimate import EstimateError, EstimateErrorParams
+from sitl_shim.estimate import EstimateError, EstimateErrorParams, InsEstimate, InsEstimateParams
 from sitl_shim.px4_modes import NavState
 from sitl_shim.px4_params import ParamStore
 from sitl_shim.px4_sih import Px4SihModel, Px4SihParams
@@ -143,6 +145,7 @@ def ned_to_enu(v: FloatArray) -> FloatArray:
 _NAN3 = (math.nan, math.nan, math.nan)
 _ZERO3 = np.zeros(3)  # shared: no disturbance (read-only)
 _ZERO3.flags.writeable = False
+_ZERO_MISSED = (0.0, 0.0, 0.0)  # a model without attitude errors: the estimator misses nothing
 
 
 def _nan3() -> FloatArray:
@@ -212,7 +215,7 @@ class Vehicle:
         params: Mapping[str, float] | None = None,
         yaw_rad: float = 0.0,
         sih_params: Px4SihParams | None = None,
-        estimate: EstimateErrorParams | None = None,
+        estimate: EstimateErrorParams | InsEstimateParams | None = None,
         seed: tuple[int, ...] = (0,),
         boot_offset_s: float = 0.0,
     ) -> None:
@@ -251,11 +254,14 @@ class Vehicle:
             self.model = Px4SihModel(start, sih_params, yaw_rad, seed=(*seed, self.sysid))
         else:
             self.model = QuadrotorModel(start, quad_params, yaw_rad)
-        self.estimate = (
-            None
-            if estimate is None
-            else EstimateError(estimate, np.random.default_rng([*map(abs, seed), self.sysid, 0xE5]))
-        )
+        self.estimate: EstimateError | InsEstimate | None = None
+        if estimate is not None:
+            rng = np.random.default_rng([*map(abs, seed), self.sysid, 0xE5])
+            self.estimate = (
+                InsEstimate(estimate, rng)
+                if isinstance(estimate, InsEstimateParams)
+                else EstimateError(estimate, rng)
+            )
         self.cmdr = CommanderState(armed=airborne)
         self.autodisarm = AutoDisarm(flown=airborne)
         self.landed = not airborne
@@ -745,7 +751,7 @@ class Vehicle:
         self._update_nav(now_s)
         m = self.model
         if self.estimate is not None:
-            self.estimate.step(dt_s)
+            self.estimate.step(dt_s, getattr(m, "missed_acc_enu_m_s2", _ZERO_MISSED))
         ref = self._reference()
         self._last_ref = ref
         if ref is not None:
