@@ -38,14 +38,18 @@ import pytest
 
 from formation.scenario import load_yaml
 from formation.schema import EkfEstimateNoise
+from sitl_shim.estimate import EstimateErrorParams
 from sitl_shim.px4_sih import Px4SihModel, Px4SihParams
 from sitl_shim.quadrotor import Limits, Reference
 from tools.px4.fit_profile import (
     RECORDING,
     fit,
     fly,
+    hold_numbers,
     north_step,
+    profile_from_conditions,
     profile_numbers,
+    recorded_hold,
     recorded_initial_velocities,
     recorded_numbers,
 )
@@ -63,7 +67,7 @@ CASES: dict[str, Case] = {
     "px4-sih-ekf": (
         RECORDING.with_name("responses-v1.16.0-sih-ekf.npz"),
         {k: v for k, v in SIH_EKF_PROFILE["dynamics"].items() if k != "kind"},
-        {k: v for k, v in SIH_EKF_PROFILE["estimate_noise"].items() if k != "kind"},
+        dict(SIH_EKF_PROFILE["estimate_noise"]),
         "zero_accel",
     ),
 }
@@ -96,9 +100,10 @@ def test_the_fit_script_reproduces_the_profile(case: Case) -> None:
     for name, value in f["params"].items():
         assert getattr(profile, name) == pytest.approx(value, rel=0.02, abs=1e-3), name
     assert f["thrust_gain"] == pytest.approx(1.0, abs=0.05)  # truth: v̇ = g·tilt − k·v
-    noise = EkfEstimateNoise(**est)
-    for name, value in f["estimate_noise"].items():
-        assert getattr(noise, name) == pytest.approx(value, rel=0.02, abs=0.011), name
+    if est.get("kind", "ekf") == "ekf":  # (an ins estimate is fitted to holds: below)
+        noise = EkfEstimateNoise(**{k: v for k, v in est.items() if k != "kind"})
+        for name, value in f["estimate_noise"].items():
+            assert getattr(noise, name) == pytest.approx(value, rel=0.02, abs=0.011), name
 
 
 def test_velocity_at_3_and_6_s_within_20_percent(
@@ -153,3 +158,52 @@ def test_errors_are_seeded_per_vehicle_and_mirrored() -> None:
         a.step(ref, np.zeros(3), 0.01, lim)
         m.step(ref, np.zeros(3), 0.01, lim)
     assert m.tilt_error.value == pytest.approx(-a.tilt_error.value)
+
+
+#: the position holds the px4-sih-ekf profile's estimate is fitted to: PX4 with px4-sih-ekf's
+#: EKF2 settings and its default position gains, and with the formation's (px4-sih.yaml)
+HOLD_RECORDINGS = ("responses-v1.16.0-sih-ekf.npz", "responses-v1.16.0-sih-ekf-firm.npz")
+
+
+@pytest.mark.parametrize("name", HOLD_RECORDINGS)
+def test_the_px4_sih_ekf_profile_holds_a_point_as_px4_does(name: str) -> None:
+    """The shim's hold against PX4's, per ENU axis (8 profile vehicles, 60 s each, the loop
+    closed on the estimate with the recording's PX4 gains; PX4: mean of 4 runs). What a
+    companion and a bearing sensor see: truth − setpoint within 20 %, estimate − truth within
+    20 %, estimate − setpoint and the velocity error within 30 %; and the sign PX4 shows for
+    the correlation of estimate − setpoint with estimate − truth (negative on every axis: the
+    truth moves in ways the estimate misses). The ``ekf`` kind of the profile before, with
+    PX4's own estimate − truth sizes, held 25–40 % too tight in truth with that correlation
+    positive (docs/px4-observations.md (o))."""
+    rec, lim = recorded_hold(RECORDING.with_name(name))
+    dyn, est = profile_from_conditions(ROOT / "configs" / "conditions" / "px4-sih-ekf-profile.yaml")
+    flown = hold_numbers(dyn, est, lim, seeds=8)
+    tol = {"truth_vs_sp": 0.20, "est_minus_truth": 0.20, "est_vs_sp": 0.30, "vel_err": 0.30}
+    for key, rel in tol.items():
+        for axis in range(3):
+            want, got = rec[key]["mean"][axis], flown[key]["mean"][axis]
+            assert got == pytest.approx(want, rel=rel), (key, "ENU"[axis], got, want)
+    for axis in range(3):
+        assert rec["corr_est_sp_err"]["mean"][axis] < 0
+        assert flown["corr_est_sp_err"]["mean"][axis] < 0, ("ENU"[axis], flown["corr_est_sp_err"])
+
+
+def test_the_former_independent_estimate_error_fails_that_check() -> None:
+    """The same profile with the estimate it had before (``kind: ekf``, PX4's own estimate −
+    truth sizes and times, independent of the vehicle): the hold test above would catch it,
+    the truth 25–40 % too tight and the correlation positive (what the ins kind fixes)."""
+    rec, lim = recorded_hold(RECORDING.with_name("responses-v1.16.0-sih-ekf-firm.npz"))
+    dyn, _ = profile_from_conditions(ROOT / "configs" / "conditions" / "px4-sih-ekf-profile.yaml")
+    former = EstimateErrorParams(
+        pos_sd_m=(0.06, 0.05, 0.12),
+        pos_tau_s=(1.2, 1.9, 3.4),
+        vel_sd_m_s=(0.13, 0.06, 0.11),
+        vel_tau_s=(1.1, 1.7, 2.2),
+    )
+    flown = hold_numbers(dyn, former, lim, seeds=8)
+    for axis in range(3):
+        want, got = rec["est_minus_truth"]["mean"][axis], flown["est_minus_truth"]["mean"][axis]
+        assert got == pytest.approx(want, rel=0.30)  # the estimate error itself is PX4's
+        want, got = rec["truth_vs_sp"]["mean"][axis], flown["truth_vs_sp"]["mean"][axis]
+        assert got < 0.8 * want, ("ENU"[axis], got, want)
+        assert flown["corr_est_sp_err"]["mean"][axis] > 0

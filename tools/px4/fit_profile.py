@@ -29,6 +29,22 @@ examples:
   tools/px4/fit_profile.py --wander zero_accel \
       --recording tests/data/px4/responses-v1.16.0-sih-ekf.npz
                       # PX4 with conditions/px4-sih-ekf.yaml's EKF2 (px4-sih-ekf-profile.yaml)
+  tools/px4/fit_profile.py --wander zero_accel \
+      --recording tests/data/px4/responses-v1.16.0-sih-ekf.npz \
+      --profile configs/conditions/px4-sih-ekf-profile.yaml \
+      --hold tests/data/px4/responses-v1.16.0-sih-ekf.npz \
+      --hold tests/data/px4/responses-v1.16.0-sih-ekf-firm.npz [--fit-ins]
+                      # and the profile's position holds beside PX4's, with PX4's default and
+                      # the formation's (px4-sih.yaml) position gains; --fit-ins fits the
+                      # estimate_noise {kind: ins} of px4-sih-ekf-profile.yaml to them
+
+The position hold (``fly_hold``): PX4's position loop closed on the estimate, as the shim
+closes it. Its numbers per axis (HOLD_KEYS): truth − setpoint, estimate − setpoint, estimate −
+truth, velocity error, and the correlation of estimate − setpoint with estimate − truth. That
+correlation is negative on PX4 (−0.3 … −0.7): the vehicle's attitude errors move the truth,
+and the estimate misses the motion until the GPS shows it, which ``estimate_noise {kind:
+ins}`` models (``sitl_shim.estimate.InsEstimate``). An error process independent of the
+vehicle (``kind: ekf``) makes it positive and the truth hold too tight.
 """
 
 from __future__ import annotations
@@ -46,6 +62,9 @@ from numpy.typing import NDArray
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
+from formation.scenario import load_yaml
+from formation.schema import EkfEstimateNoise, InsEstimateNoise, Px4SihDynamics
+from sitl_shim.estimate import EstimateError, EstimateErrorParams, InsEstimate, InsEstimateParams
 from sitl_shim.px4_sih import Px4SihModel, Px4SihParams
 from sitl_shim.quadrotor import Limits, Reference
 from tools.px4.record_responses import _corr_time, _nearest, _seg, _tilt_acc_ne, _yaw, load
@@ -53,6 +72,7 @@ from tools.px4.record_responses import _corr_time, _nearest, _seg, _tilt_acc_ne,
 FloatArray = NDArray[np.float64]
 ROOT = Path(__file__).resolve().parents[2]
 RECORDING = ROOT / "tests" / "data" / "px4" / "responses-v1.16.0.npz"
+_ZERO3 = np.zeros(3)
 SEGMENTS = ("ekf_hover", "pos_hold", "accel_north", "accel_up", "zero_accel", "pos_vel_line")
 
 
@@ -391,6 +411,171 @@ def profile_numbers(
     }
 
 
+# -- the position hold: truth, estimate and their errors, closed on the estimate -----------------
+
+#: per ENU axis, over a position hold: RMS of truth − setpoint, estimate − setpoint, estimate −
+#: truth (position) and of the velocity estimate − truth, and the correlation of (estimate −
+#: setpoint) with (estimate − truth): negative on PX4, where the truth moves in ways the
+#: estimate misses (its attitude errors), positive for an error independent of the vehicle
+HOLD_KEYS = ("truth_vs_sp", "est_vs_sp", "est_minus_truth", "vel_err", "corr_est_sp_err")
+HOLD_GAINS = ("MPC_XY_P", "MPC_XY_VEL_P_ACC", "MPC_XY_VEL_I_ACC", "MPC_Z_P")
+
+
+def _hold_stats(tv: FloatArray, e: FloatArray, ev: FloatArray) -> dict[str, list[float]]:
+    c = tv + e
+
+    def rms(a: FloatArray) -> list[float]:
+        return [float(x) for x in np.sqrt(np.mean(a**2, axis=0))]
+
+    corr = np.mean((c - c.mean(0)) * (e - e.mean(0)), axis=0) / (c.std(0) * e.std(0))
+    return {
+        "truth_vs_sp": rms(tv),
+        "est_vs_sp": rms(c),
+        "est_minus_truth": rms(e),
+        "vel_err": rms(ev),
+        "corr_est_sp_err": [float(x) for x in corr],
+    }
+
+
+def _mean_sd(rows: list[dict[str, list[float]]]) -> dict[str, dict[str, list[float]]]:
+    return {
+        k: {
+            "mean": np.mean([r[k] for r in rows], axis=0).tolist(),
+            "sd": np.std([r[k] for r in rows], axis=0, ddof=1).tolist(),
+        }
+        for k in HOLD_KEYS
+    }
+
+
+def recorded_hold(
+    path: Path, segment: str = "ekf_hover", skip_s: float = 5.0
+) -> tuple[dict[str, dict[str, list[float]]], Limits]:
+    """The recording's position hold (``segment``, its first ``skip_s`` left out): HOLD_KEYS
+    per ENU axis, mean and sd over its runs; and the PX4 position gains it was flown with."""
+    meta, runs = load(path)
+    rows = []
+    for rm, d in zip(meta["runs"], runs, strict=True):
+        s = _segment(rm, segment)
+        te, est = _seg(d, "est_pos", s["t_start"] + skip_s, s["t_end"])
+        tt, tr = _seg(d, "truth", s["t_start"], s["t_end"] + 1.0)
+        truth = np.stack([np.interp(te, tt, tr[:, i]) for i in range(6)], axis=1)
+        truth[:, :3] -= np.asarray(rm["origin_enu"])  # into PX4's local frame
+        sp = np.asarray(s["start_enu"])
+        rows.append(
+            _hold_stats(truth[:, :3] - sp, est[:, :3] - truth[:, :3], est[:, 3:6] - truth[:, 3:6])
+        )
+    env = meta["runs"][0].get("params_env", {})
+    d0 = Limits()
+    lim = Limits(
+        xy_p_per_s=float(env.get("MPC_XY_P", d0.xy_p_per_s)),
+        xy_vel_p_per_s=float(env.get("MPC_XY_VEL_P_ACC", d0.xy_vel_p_per_s)),
+        xy_vel_i_per_s2=float(env.get("MPC_XY_VEL_I_ACC", d0.xy_vel_i_per_s2)),
+        z_p_per_s=float(env.get("MPC_Z_P", d0.z_p_per_s)),
+    )
+    return _mean_sd(rows), lim
+
+
+def fly_hold(
+    params: Px4SihParams,
+    estimate: EstimateErrorParams | InsEstimateParams,
+    lim: Limits,
+    seed: int,
+    duration_s: float = 60.0,
+    settle_s: float = 10.0,
+    dt_s: float = 0.004,
+) -> dict[str, list[float]]:
+    """One profile vehicle holding a point at 10 m for ``duration_s`` after ``settle_s``,
+    PX4's position loop closed on its estimate as the shim closes it (``Vehicle._on_estimate``:
+    the setpoint shifted by −error, the velocity target by −velocity error); HOLD_KEYS."""
+    m = Px4SihModel(np.array([0.0, 0.0, 10.0]), params, seed=(1, seed))
+    rng = np.random.default_rng([1, seed, 0xE5])
+    est: EstimateError | InsEstimate = (
+        InsEstimate(estimate, rng)
+        if isinstance(estimate, InsEstimateParams)
+        else EstimateError(estimate, rng)
+    )
+    sp = np.array([0.0, 0.0, 10.0])
+    rows = []
+    every = max(1, round(0.032 / dt_s))  # PX4's estimate rate in the recording (~30 Hz)
+    for i in range(round((settle_s + duration_s) / dt_s)):
+        est.step(dt_s, m.missed_acc_enu_m_s2)
+        m.step(Reference(pos_m=sp - est.pos_enu_m, vel_m_s=-est.vel_enu_m_s), _ZERO3, dt_s, lim)
+        if i % every == 0 and i * dt_s >= settle_s:
+            rows.append(np.concatenate([m.pos_enu_m - sp, est.pos_enu_m, est.vel_enu_m_s]))
+    r = np.array(rows)
+    return _hold_stats(r[:, :3], r[:, 3:6], r[:, 6:9])
+
+
+def hold_numbers(
+    params: Px4SihParams,
+    estimate: EstimateErrorParams | InsEstimateParams,
+    lim: Limits,
+    seeds: int = 8,
+) -> dict[str, dict[str, list[float]]]:
+    """``fly_hold`` over ``seeds`` vehicles: HOLD_KEYS per ENU axis, mean and sd."""
+    return _mean_sd([fly_hold(params, estimate, lim, k) for k in range(seeds)])
+
+
+def profile_from_conditions(
+    path: Path,
+) -> tuple[Px4SihParams, EstimateErrorParams | InsEstimateParams]:
+    """The ``px4_sih`` dynamics and the estimate of a condition preset (profile) file."""
+    doc = load_yaml(path)
+    dyn = Px4SihDynamics(**{k: v for k, v in doc["dynamics"].items() if k != "kind"})
+    en = dict(doc.get("estimate_noise") or {"kind": "ekf"})
+    kind = en.pop("kind")
+    if kind == "ins":
+        return Px4SihParams(**dyn.params()), InsEstimateParams(**InsEstimateNoise(**en).params())
+    return Px4SihParams(**dyn.params()), EstimateErrorParams(**EkfEstimateNoise(**en).params())
+
+
+def fit_ins(
+    recordings: Sequence[Path],
+    params: Px4SihParams,
+    seeds: int = 8,
+    filter_acc: Sequence[float] = (1.5, 2.0, 2.5, 3.0, 4.0, 5.0),
+    acc_error_sd: Sequence[float] = (0.0, 0.1, 0.2, 0.3),
+    acc_error_tau: Sequence[float] = (1.0, 5.0),
+    progress: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
+    """The ``estimate_noise: {kind: ins}`` parameters that PX4's position holds in
+    ``recordings`` show best, per ENU axis over a grid of (filter_acc_noise, acc_error sd,
+    acc_error tau): the least sum of squared log ratios of the flown to the recorded
+    truth − setpoint, estimate − setpoint, estimate − truth and velocity errors (HOLD_KEYS
+    but the correlation, which is the check), each recording's hold flown with its own PX4
+    gains. The axes barely interact (only through the heading error), so one flight per grid
+    point serves all three. Slow: a few minutes."""
+    targets = [recorded_hold(p) for p in recordings]
+    keys = ("truth_vs_sp", "est_vs_sp", "est_minus_truth", "vel_err")
+    best: list[tuple[float, tuple[float, float, float]]] = [(math.inf, (0.0, 0.0, 1.0))] * 3
+    for q in filter_acc:
+        for sd in acc_error_sd:
+            for tau in acc_error_tau if sd > 0 else acc_error_tau[:1]:
+                ep = InsEstimateParams(
+                    filter_acc_noise_m_s2=(q, q, q),
+                    acc_error_sd_m_s2=(sd, sd, sd),
+                    acc_error_tau_s=(tau, tau, tau),
+                )
+                cost = np.zeros(3)
+                for rec, lim in targets:
+                    flown = hold_numbers(params, ep, lim, seeds)
+                    for k in keys:
+                        ratio = np.asarray(flown[k]["mean"]) / np.asarray(rec[k]["mean"])
+                        cost += np.log(ratio) ** 2
+                for i in range(3):
+                    if cost[i] < best[i][0]:
+                        best[i] = (float(cost[i]), (q, sd, tau))
+                if progress:
+                    c = np.round(cost, 3).tolist()
+                    progress(f"filter_acc {q} acc_error {sd}/{tau} s: cost E/N/U {c}")
+    return {
+        "filter_acc_noise_m_s2": [b[1][0] for b in best],
+        "acc_error_sd_m_s2": [b[1][1] for b in best],
+        "acc_error_tau_s": [b[1][2] for b in best],
+        "cost": [b[0] for b in best],
+    }
+
+
 RECORDED_KEYS = {
     "v_north_3s": ("accel_north", "v_north_3s"),
     "v_north_6s": ("accel_north", "v_north_6s"),
@@ -426,7 +611,30 @@ def main(argv: list[str] | None = None) -> int:
         "profile's) or the 30 s of zero acceleration, which is how followers fly",
     )
     ap.add_argument("--json", type=Path, help="also write the numbers here")
+    ap.add_argument(
+        "--hold",
+        type=Path,
+        action="append",
+        default=[],
+        metavar="RECORDING",
+        help="also fly the position hold of this recording (repeatable; its own PX4 gains) with "
+        "--profile's dynamics and estimate and print both",
+    )
+    ap.add_argument(
+        "--profile",
+        type=Path,
+        default=None,
+        help="the condition preset whose profile --hold flies (default: the fitted dynamics "
+        "with the fitted ekf estimate noise)",
+    )
+    ap.add_argument(
+        "--fit-ins",
+        action="store_true",
+        help="fit estimate_noise {kind: ins} to the --hold recordings' holds (a grid, minutes)",
+    )
     args = ap.parse_args(argv)
+    if args.fit_ins and not args.hold:
+        ap.error("--fit-ins needs at least one --hold RECORDING")
     f = fit(args.recording, args.wander)
     params = Px4SihParams(**f["params"])
     ours = profile_numbers(params, args.seeds, recorded_initial_velocities(args.recording))
@@ -444,9 +652,45 @@ def main(argv: list[str] | None = None) -> int:
         print(
             f"{k:14s} {r['mean']:+9.3f} ± {r['sd']:.3f}          {o['mean']:+9.3f} ± {o['sd']:.3f}"
         )
+    holds: dict[str, Any] = {}
+    if args.hold:
+        if args.profile is not None:
+            dyn, est = profile_from_conditions(args.profile)
+        else:
+            dyn, est = (
+                params,
+                EstimateErrorParams(**{k: tuple(v) for k, v in f["estimate_noise"].items()}),
+            )
+        if args.fit_ins:
+            print("\nfitting estimate_noise {kind: ins} to the holds (grid) ...", flush=True)
+            ins = fit_ins(args.hold, dyn, progress=lambda m: print("  " + m, flush=True))
+            print("estimate_noise (kind ins), E / N / U:")
+            for k, v in ins.items():
+                print(f"  {k:22s} {v}")
+            holds["fit_ins"] = ins
+            est = InsEstimateParams(
+                filter_acc_noise_m_s2=tuple(ins["filter_acc_noise_m_s2"]),
+                acc_error_sd_m_s2=tuple(ins["acc_error_sd_m_s2"]),
+                acc_error_tau_s=tuple(ins["acc_error_tau_s"]),
+            )
+        for path in args.hold:
+            rh, lim = recorded_hold(path)
+            oh = hold_numbers(dyn, est, lim)
+            holds[str(path)] = {"recorded": rh, "profile": oh}
+            print(
+                f"\nposition hold of {path.name} (MPC_XY_P {lim.xy_p_per_s}, MPC_XY_VEL_P_ACC "
+                f"{lim.xy_vel_p_per_s}, MPC_Z_P {lim.z_p_per_s}), E / N / U, PX4 | profile:"
+            )
+            for k in HOLD_KEYS:
+                pm, om = rh[k]["mean"], oh[k]["mean"]
+                print(
+                    f"  {k:16s} {' '.join(f'{x:+.3f}' for x in pm)}  |  "
+                    + " ".join(f"{x:+.3f}" for x in om)
+                )
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"fit": f, "profile": ours, "recorded": rec}, indent=1))
+        doc = {"fit": f, "profile": ours, "recorded": rec, "holds": holds}
+        args.json.write_text(json.dumps(doc, indent=1))
     return 0
 
 
