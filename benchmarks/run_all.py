@@ -3,8 +3,10 @@
     .venv/bin/python benchmarks/run_all.py [--skip-demo] [--px4 DIR]
 
 The demo benchmark flies the paper's formation twice through the full stack (~6 minutes), the
-body-frame one small5 14 times (~15 minutes); --skip-demo leaves both out. --px4 DIR (a PX4
-SITL build folder, e.g. ../shared/px4) adds small5 on real PX4 SITL + SIH (~10 minutes).
+body-frame one small5 14 times (~15 minutes), the shim-profile one PX4's two formation files on
+the shim's PX4-calibrated profile 6 times each (~8 minutes); --skip-demo leaves them out.
+--px4 DIR (a PX4 SITL build folder, e.g. ../shared/px4) adds small5 on real PX4 SITL + SIH
+(~10 minutes).
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ def main() -> int:
         ("bench_security.py",),
     ]
     if not args.skip_demo:
-        names += [("bench_demo.py",), ("bench_body_frames.py",)]
+        names += [("bench_demo.py",), ("bench_body_frames.py",), ("bench_shim_profile.py",)]
     if args.px4:
         names.append(("bench_px4.py", "--px4", args.px4))
     failed = []
