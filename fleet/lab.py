@@ -12,6 +12,15 @@ world bearings are rotated by ``ENU_FROM_NED R_est Rᵀ NED_FROM_ENU``, with ``R
 quadrotor model's own) and ``R_est`` wrong by ``attitude_bias_deg`` plus ``attitude_noise_deg``
 noise per Euler angle and frame. Timing errors of the attitude (interpolation, TIMESYNC) are not
 modelled.
+
+PX4's loops (lagged dynamics: ``quadrotor``, ``px4_sih``): the leaders' position and velocity
+loops use the scenario's ``px4_params`` (MPC_* gains and limits, PX4's defaults otherwise), and
+with ``estimate_noise`` they close on the autopilot's estimate as the shim's vehicles do
+(``sitl_shim.estimate.reference_on_estimate``; the same per-vehicle seeds, and with ``kind:
+ins`` the estimate misses what the ``px4_sih`` attitude errors do). The followers fly
+acceleration only, which no estimate enters. With ``ideal`` dynamics the leaders fly their
+reference exactly (the estimate is not modelled). The lab starts at the formation's t0: it has
+no take-off, form-up or hold before it.
 """
 
 from __future__ import annotations
@@ -20,6 +29,7 @@ import math
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -33,18 +43,27 @@ from formation.trajectories import Trajectory, velocities
 from sitl_shim.bearing_noise import perturb
 from sitl_shim.disturbances import Disturbance, disturbances_for
 from sitl_shim.dynamics import double_integrator_step
+from sitl_shim.estimate import (
+    EstimateError,
+    InsEstimate,
+    estimate_params_of,
+    make_estimate,
+    reference_on_estimate,
+)
+from sitl_shim.px4_params import ParamStore
 from sitl_shim.px4_sih import Px4SihModel, Px4SihParams
-from sitl_shim.quadrotor import Limits as QuadLimits
 from sitl_shim.quadrotor import (
     QuadrotorModel,
     QuadrotorParams,
     QuadrotorStack,
     Reference,
     attitude_from_thrust,
+    limits_from_params,
 )
 
 FloatArray = NDArray[np.float64]
 DIVERGED_M = 1.0e3  # any agent this far from the start: stop, the run diverged
+_NO_MISS = (0.0, 0.0, 0.0)  # the quadrotor model has no attitude error for an estimate to miss
 
 
 @dataclass
@@ -146,11 +165,29 @@ def simulate(
     sih_models = None  # px4_sih: every agent its own model (its own random errors), one by one
     if sc.dynamics.kind == "px4_sih":  # the same per-vehicle errors as the shim's vehicles
         sih = Px4SihParams(**sc.dynamics.params())
-        sih_models = [Px4SihModel(p[r], sih, seed=(sc.seed, sc.agents[r].id)) for r in range(sc.n)]
+        sih_models = [
+            Px4SihModel(p[r], sih, seed=(sc.seed, sc.agents[r].instance + 1)) for r in range(sc.n)
+        ]
     f_index = {r: k for k, r in enumerate(rows_f)}
     dist_by_row = dict(dists)
     l_index = {r: k for k, r in enumerate(rows_l)}
-    quad_limits = QuadLimits()
+    # PX4's position and velocity loops (the leaders'), with the scenario's px4_params
+    quad_limits = limits_from_params(ParamStore(dict(sc.px4_params)).get)
+    # the leaders fly their reference on their autopilot's estimate, as the shim's vehicles do
+    # (estimate_noise; the followers fly acceleration only, which no estimate enters)
+    est_params = estimate_params_of(sc.estimate_noise) if sc.dynamics.kind != "ideal" else None
+    leader_est: dict[int, EstimateError | InsEstimate] = {}
+    if est_params is not None:
+        leader_est = {
+            r: make_estimate(est_params, (sc.seed,), sc.agents[r].instance + 1) for r in rows_l
+        }
+
+    def on_estimate(r: int, ref: Reference, dt_s: float, missed: Any) -> Reference:
+        est = leader_est.get(r)
+        if est is None:
+            return ref
+        est.step(dt_s, missed)
+        return reference_on_estimate(ref, est.pos_enu_m, est.vel_enu_m_s)
 
     # every sensed pair (follower k, neighbour j), follower by follower, neighbours in order:
     # the group's edges
@@ -261,6 +298,7 @@ def simulate(
                         traj = leader_traj[l_index[r]]
                         assert traj is not None
                         ref = leader_ref(r, traj, ts + 0.5 * dt)
+                        ref = on_estimate(r, ref, dt, sm.missed_acc_enu_m_s2)
                         d_r = np.zeros(3)
                     else:
                         ref = Reference(acc_m_s2=u_hold[fk].copy())
@@ -283,7 +321,8 @@ def simulate(
                 for r, model in quads.items():  # leaders: PX4-like position/velocity loop
                     traj = leader_traj[l_index[r]]
                     assert traj is not None
-                    model.step(leader_ref(r, traj, ts + 0.5 * dt), zero3, dt, quad_limits)
+                    ref = on_estimate(r, leader_ref(r, traj, ts + 0.5 * dt), dt, _NO_MISS)
+                    model.step(ref, zero3, dt, quad_limits)
                 for fk, d in dist_k:
                     d_f[fk] = d.accel(ts, stack.pos_enu_m[fk])
                 stack.step(u_hold, d_f, dt, quad_limits)

@@ -35,6 +35,9 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from formation.schema import EkfEstimateNoise, InsEstimateNoise, NoEstimateNoise
+from sitl_shim.quadrotor import Reference
+
 FloatArray = NDArray[np.float64]
 _BLOCK = 512
 ONE_OVER_E_ORDER2 = 2.1462  # u at which (1 + u)·e^(−u) = 1/e
@@ -303,3 +306,49 @@ class InsEstimate:
             w = self._normals()
         self.pos_enu_m = np.array(op)
         self.vel_enu_m_s = np.array(ov)
+
+
+def make_estimate(
+    params: EstimateErrorParams | InsEstimateParams, seed: Sequence[int], sysid: int
+) -> EstimateError | InsEstimate:
+    """A vehicle's estimate error, seeded by the scenario ``seed`` and its MAVLink ``sysid``
+    (the shim's vehicles and ``fleet lab`` draw the same errors for the same agent)."""
+    rng = np.random.default_rng([*map(abs, seed), sysid, 0xE5])
+    if isinstance(params, InsEstimateParams):
+        return InsEstimate(params, rng)
+    return EstimateError(params, rng)
+
+
+def estimate_params_of(
+    spec: NoEstimateNoise | EkfEstimateNoise | InsEstimateNoise,
+) -> EstimateErrorParams | InsEstimateParams | None:
+    """The scenario's ``estimate_noise`` section as the core's parameters (None: no error)."""
+    if spec.kind == "ekf":
+        return EstimateErrorParams(**spec.params())
+    if spec.kind == "ins":
+        return InsEstimateParams(**spec.params())
+    return None
+
+
+def reference_on_estimate(
+    ref: Reference, e_p: FloatArray, e_v: FloatArray, vel_loop: bool = True
+) -> Reference:
+    """The reference the truth follows when the autopilot's loops close on an estimate wrong by
+    ``e_p`` / ``e_v`` (estimate − truth): position targets shifted by −e_p and velocity targets
+    (and, with a velocity loop under the position loop, the feed-forward of position axes) by
+    −e_v. Exact for these linear loops: k(p_sp − p̂) = k((p_sp − e) − p). Acceleration-only
+    axes and a motors-off reference are left alone."""
+    if ref.motors_off:
+        return ref
+    pos = [0.0, 0.0, 0.0]
+    vel = [0.0, 0.0, 0.0]
+    for i in range(3):
+        p_i, v_i = float(ref.pos_m[i]), float(ref.vel_m_s[i])
+        pos[i] = p_i - float(e_p[i])  # NaN stays NaN
+        if math.isfinite(p_i):
+            vel[i] = ((v_i if math.isfinite(v_i) else 0.0) - float(e_v[i])) if vel_loop else v_i
+        else:
+            vel[i] = v_i - float(e_v[i])  # a velocity axis (NaN stays NaN)
+    return Reference(
+        np.array(pos), np.array(vel), ref.acc_m_s2, ref.vel_up_max_m_s, ref.vel_dn_max_m_s
+    )

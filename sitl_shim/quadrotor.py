@@ -22,6 +22,7 @@ control (as on PX4); the velocity loop's integrator does under velocity/position
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -75,6 +76,25 @@ class Limits:
     @property
     def tan_tilt_max(self) -> float:
         return math.tan(self.tilt_max_rad)
+
+
+def limits_from_params(get: Callable[[str], float]) -> Limits:
+    """PX4's controller limits and gains from its MPC_* parameters (``get``: a parameter's
+    value by name, e.g. ``sitl_shim.px4_params.ParamStore.get``)."""
+    return Limits(
+        acc_up_max_m_s2=get("MPC_ACC_UP_MAX"),
+        acc_down_max_m_s2=get("MPC_ACC_DOWN_MAX"),
+        tilt_max_rad=math.radians(get("MPC_TILTMAX_AIR")),
+        xy_vel_max_m_s=get("MPC_XY_VEL_MAX"),
+        z_vel_up_max_m_s=get("MPC_Z_VEL_MAX_UP"),
+        z_vel_dn_max_m_s=get("MPC_Z_VEL_MAX_DN"),
+        xy_p_per_s=get("MPC_XY_P"),
+        z_p_per_s=get("MPC_Z_P"),
+        xy_vel_p_per_s=get("MPC_XY_VEL_P_ACC"),
+        xy_vel_i_per_s2=get("MPC_XY_VEL_I_ACC"),
+        z_vel_p_per_s=get("MPC_Z_VEL_P_ACC"),
+        z_vel_i_per_s2=get("MPC_Z_VEL_I_ACC"),
+    )
 
 
 @dataclass(frozen=True)

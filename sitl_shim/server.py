@@ -80,7 +80,7 @@ def default_vehicle_factory(
 ) -> VehicleLike:
     """Build ``sitl_shim.vehicle.Vehicle`` for one agent of the world; its disturbances run on
     flight time, 0 at sim time ``flight_epoch_s``."""
-    from sitl_shim.estimate import EstimateErrorParams, InsEstimateParams
+    from sitl_shim.estimate import estimate_params_of
     from sitl_shim.px4_sih import Px4SihParams
     from sitl_shim.quadrotor import QuadrotorParams
     from sitl_shim.vehicle import Vehicle
@@ -96,10 +96,9 @@ def default_vehicle_factory(
         kwargs["quad_params"] = QuadrotorParams(**world.dynamics.params())
     elif world.dynamics.kind == "px4_sih":
         kwargs["sih_params"] = Px4SihParams(**world.dynamics.params())
-    if world.estimate_noise.kind == "ekf":
-        kwargs["estimate"] = EstimateErrorParams(**world.estimate_noise.params())
-    elif world.estimate_noise.kind == "ins":
-        kwargs["estimate"] = InsEstimateParams(**world.estimate_noise.params())
+    est = estimate_params_of(world.estimate_noise)
+    if est is not None:
+        kwargs["estimate"] = est
     if world.px4_params:
         kwargs["params"] = dict(world.px4_params)
     v: VehicleLike = Vehicle(agent.instance, np.array(agent.initial_m, dtype=float), **kwargs)

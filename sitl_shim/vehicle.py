@@ -61,7 +61,14 @@ from sitl_shim.commander import (
     transition,
 )
 from sitl_shim.disturbances import Disturbance
-from sitl_shim.estimate import EstimateError, EstimateErrorParams, InsEstimate, InsEstimateParams
+from sitl_shim.estimate import (
+    EstimateError,
+    EstimateErrorParams,
+    InsEstimate,
+    InsEstimateParams,
+    make_estimate,
+    reference_on_estimate,
+)
 from sitl_shim.px4_modes import NavState
 from sitl_shim.px4_params import ParamStore
 from sitl_shim.px4_sih import Px4SihModel, Px4SihParams
@@ -73,6 +80,7 @@ from sitl_shim.quadrotor import (
     QuadrotorModel,
     QuadrotorParams,
     Reference,
+    limits_from_params,
 )
 
 FloatArray = NDArray[np.float64]
@@ -254,14 +262,9 @@ class Vehicle:
             self.model = Px4SihModel(start, sih_params, yaw_rad, seed=(*seed, self.sysid))
         else:
             self.model = QuadrotorModel(start, quad_params, yaw_rad)
-        self.estimate: EstimateError | InsEstimate | None = None
-        if estimate is not None:
-            rng = np.random.default_rng([*map(abs, seed), self.sysid, 0xE5])
-            self.estimate = (
-                InsEstimate(estimate, rng)
-                if isinstance(estimate, InsEstimateParams)
-                else EstimateError(estimate, rng)
-            )
+        self.estimate: EstimateError | InsEstimate | None = (
+            None if estimate is None else make_estimate(estimate, seed, self.sysid)
+        )
         self.cmdr = CommanderState(armed=airborne)
         self.autodisarm = AutoDisarm(flown=airborne)
         self.landed = not airborne
@@ -643,21 +646,7 @@ class Vehicle:
     def _limits(self) -> Limits:
         if self._limits_cache is not None and self._limits_cache[0] == self.params.version:
             return self._limits_cache[1]
-        g = self.params.get
-        lim = Limits(
-            acc_up_max_m_s2=g("MPC_ACC_UP_MAX"),
-            acc_down_max_m_s2=g("MPC_ACC_DOWN_MAX"),
-            tilt_max_rad=math.radians(g("MPC_TILTMAX_AIR")),
-            xy_vel_max_m_s=g("MPC_XY_VEL_MAX"),
-            z_vel_up_max_m_s=g("MPC_Z_VEL_MAX_UP"),
-            z_vel_dn_max_m_s=g("MPC_Z_VEL_MAX_DN"),
-            xy_p_per_s=g("MPC_XY_P"),
-            z_p_per_s=g("MPC_Z_P"),
-            xy_vel_p_per_s=g("MPC_XY_VEL_P_ACC"),
-            xy_vel_i_per_s2=g("MPC_XY_VEL_I_ACC"),
-            z_vel_p_per_s=g("MPC_Z_VEL_P_ACC"),
-            z_vel_i_per_s2=g("MPC_Z_VEL_I_ACC"),
-        )
+        lim = limits_from_params(self.params.get)
         self._limits_cache = (self.params.version, lim)
         return lim
 
@@ -1099,26 +1088,13 @@ class Vehicle:
         return m.pos_enu_m + self.estimate.pos_enu_m, m.vel_enu_m_s + self.estimate.vel_enu_m_s
 
     def _on_estimate(self, ref: Reference) -> Reference:
-        """The reference the truth follows when the loops close on the estimate: position
-        targets shifted by −(position error) and velocity targets (and, with a velocity loop,
-        the feed-forward of position axes) by −(velocity error). Exact for these linear loops:
-        k(p_sp − p̂) = k((p_sp − e) − p)."""
+        """The reference the truth follows when the loops close on the estimate
+        (``sitl_shim.estimate.reference_on_estimate``)."""
         est = self.estimate
-        if est is None or ref.motors_off:
+        if est is None:
             return ref
-        e_p, e_v = est.pos_enu_m, est.vel_enu_m_s
-        vel_loop = self.dynamics != "ideal"  # a velocity loop under the position loop
-        pos = [0.0, 0.0, 0.0]
-        vel = [0.0, 0.0, 0.0]
-        for i in range(3):
-            p_i, v_i = float(ref.pos_m[i]), float(ref.vel_m_s[i])
-            pos[i] = p_i - float(e_p[i])  # NaN stays NaN
-            if math.isfinite(p_i):
-                vel[i] = ((v_i if math.isfinite(v_i) else 0.0) - float(e_v[i])) if vel_loop else v_i
-            else:
-                vel[i] = v_i - float(e_v[i])  # a velocity axis (NaN stays NaN)
-        return Reference(
-            np.array(pos), np.array(vel), ref.acc_m_s2, ref.vel_up_max_m_s, ref.vel_dn_max_m_s
+        return reference_on_estimate(
+            ref, est.pos_enu_m, est.vel_enu_m_s, vel_loop=self.dynamics != "ideal"
         )
 
     def _target_echo(self, tbm: int) -> MAVLink_message:

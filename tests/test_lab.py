@@ -14,6 +14,7 @@ from companion.config import controller_for, estimator_for
 from companion.follower import BearingFollower
 from fleet.lab import LabResult, paper_sign_pd, simulate
 from formation.scenario import Scenario, load_scenario, parse_scenario
+from tests.helpers import ROOT
 from tests.paper_data import reference_values
 
 REPO = Path(__file__).resolve().parents[1]
@@ -219,3 +220,52 @@ def test_unknown_quadrotor_parameter_is_named() -> None:
 
     with pytest.raises(ConfigError, match="tau_ms"):
         simulate(small(dynamics={"kind": "quadrotor", "tau_ms": 120}), "sta")
+
+
+def _leader_error_rms(res: LabResult) -> float:
+    """RMS over the leaders and the flight of truth − reference (from where they started)."""
+    sc = res.scenario
+    p0 = sc.initial_positions()
+    errs = []
+    for lid in sc.leader_ids:
+        r, traj = sc.row(lid), sc.agent(lid).reference()
+        assert traj is not None
+        ref = np.array([p0[r] + traj.displacement(float(t)) for t in res.t_s])
+        errs.append(res.positions_m[:, r, :] - ref)
+    return float(np.sqrt(np.mean(np.square(errs))))
+
+
+PX4_RATES = {"physics_hz": 250.0, "control_hz": 50.0, "sensing_hz": 50.0}
+
+
+def test_the_leaders_fly_with_the_scenarios_px4_gains() -> None:
+    """PX4's position loop of the lab's leaders takes the scenario's px4_params, as the shim's
+    vehicles do: a tenth of the position gain lets them lag their reference further (1.7x)."""
+    quad = {"kind": "quadrotor", "tau_s": 0.12, "drag_per_s": 0.15}
+    firm = simulate(small(dynamics=quad, rates=PX4_RATES, duration_s=10.0), "sta")
+    soft = simulate(
+        small(
+            dynamics=quad, rates=PX4_RATES, duration_s=10.0, px4_params={"MPC_XY_P": 0.1}
+        ),
+        "sta",
+    )
+    assert _leader_error_rms(soft) > 1.5 * _leader_error_rms(firm)
+
+
+def test_the_leaders_fly_on_their_estimate_as_on_px4() -> None:
+    """With the px4-sih-ekf profile (px4_sih and the ins estimate) the lab's leaders close
+    PX4's loops on an estimate that misses what their attitude errors do: they follow their
+    reference decimetres off, as PX4's did on its line at 0.1 m/s (0.15 / 0.09 / 0.16 m RMS in
+    truth, docs/px4-observations.md (o)); without the estimate only the attitude errors the
+    loop sees remain."""
+    import yaml
+
+    prof = yaml.safe_load(
+        (ROOT / "configs" / "conditions" / "px4-sih-ekf-profile.yaml").read_text()
+    )
+    base = {"dynamics": prof["dynamics"], "rates": PX4_RATES, "duration_s": 20.0}
+    base["px4_params"] = {"MPC_XY_P": 1.5, "MPC_XY_VEL_P_ACC": 3.0, "MPC_XY_VEL_I_ACC": 1.0}
+    on_est = simulate(small(**base, estimate_noise=prof["estimate_noise"]), "sta")
+    on_truth = simulate(small(**base), "sta")
+    assert 0.08 < _leader_error_rms(on_est) < 0.4
+    assert _leader_error_rms(on_est) > 1.5 * _leader_error_rms(on_truth)
