@@ -11,8 +11,11 @@ floor, hold in estimate and truth, separations).
         [--profile configs/conditions/px4-sih-ekf-profile.yaml] [--seeds 1-6 (the default)] \\
         [--flight paper10-px4-wide:40:20:20 --flight small5-px4-wide:30:10:15]
 
-Writes benchmarks/results/shim-px4-sih-ekf-profile.json (--json). Lockstep: the numbers do not
-depend on the machine's load (only the wall time does), and a seed reruns bit for bit.
+Writes benchmarks/results/shim-px4-sih-ekf-profile.json (--json). Lockstep, but a seed does
+not rerun bit for bit: with lagged dynamics the take-off and the hold before the start depend on
+the wall clock (the tick a vehicle enters OFFBOARD), and t0 follows the fleet's readiness plus
+the hold. Three runs of paper10-px4-wide seed 1 gave e_m medians 0.0419 / 0.0357 / 0.0396, so
+read the figures as a spread over seeds and reruns, as the PX4 boots are.
 """
 
 from __future__ import annotations
