@@ -47,6 +47,7 @@ test-all: $(STAMP) mosquitto containers
 lint: $(STAMP)
 	$(VENV)/bin/ruff check formation companion sitl_shim fleet tests benchmarks tools
 	$(VENV)/bin/mypy
+	$(VENV)/bin/mypy benchmarks
 	$(VENV)/bin/hadolint docker/Dockerfile
 
 bench: $(STAMP)

@@ -518,7 +518,7 @@ def analyse(
     slow = [(t, d, w) for t, d, w in ev["slow"] if lo <= t <= hi]
     gcs = [(t, d, g) for t, d, g in ev["gc"] if lo <= t <= hi]
     saves = [(n, t, d) for n, t, d in ev["save"] if lo <= t <= hi]
-    worst = []
+    worst: list[dict[str, Any]] = []
     blame: dict[str, int] = {}
     for e, ms, st in rows:
         if e < thr and len(worst) >= 10:

@@ -64,9 +64,9 @@ def run(scenario: Path, seconds: float, n_followers: int) -> dict[str, Any]:
 
         p.run(10.0, until=lambda c=core: c.session.phase is Phase.READY)
         p.command("start", t0_s=p.t + 0.2)
-        core.on_bearings = timed(core.on_bearings, "on_bearings")  # type: ignore[method-assign]
-        core.on_mavlink = timed(core.on_mavlink, "on_mavlink")  # type: ignore[method-assign]
-        core.tick = timed(core.tick, "tick")  # type: ignore[method-assign]
+        core.on_bearings = timed(core.on_bearings, "on_bearings")
+        core.on_mavlink = timed(core.on_mavlink, "on_mavlink")
+        core.tick = timed(core.tick, "tick")
         n0 = len(core.record)
         p.run(seconds)
         frames += len(core.record) - n0

@@ -16,6 +16,7 @@ import platform
 import statistics
 import time
 from pathlib import Path
+from typing import Any
 
 from fleet.lab import simulate
 from formation.scenario import load_scenario
@@ -29,7 +30,7 @@ def main() -> None:
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "lab.json"))
     args = ap.parse_args()
     sc = load_scenario(ROOT / "configs" / "paper10.yaml")
-    results: dict[str, dict[str, float]] = {}
+    results: dict[str, dict[str, Any]] = {}
     load_before = os.getloadavg()
     simulate(sc, "sta")  # warm-up: imports, caches
     for kind in ("sta", "pd"):
