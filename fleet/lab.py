@@ -29,7 +29,6 @@ import math
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -63,7 +62,6 @@ from sitl_shim.quadrotor import (
 
 FloatArray = NDArray[np.float64]
 DIVERGED_M = 1.0e3  # any agent this far from the start: stop, the run diverged
-_NO_MISS = (0.0, 0.0, 0.0)  # the quadrotor model has no attitude error for an estimate to miss
 
 
 @dataclass
@@ -182,7 +180,9 @@ def simulate(
             r: make_estimate(est_params, (sc.seed,), sc.agents[r].instance + 1) for r in rows_l
         }
 
-    def on_estimate(r: int, ref: Reference, dt_s: float, missed: Any) -> Reference:
+    def on_estimate(
+        r: int, ref: Reference, dt_s: float, missed: tuple[float, float, float]
+    ) -> Reference:
         est = leader_est.get(r)
         if est is None:
             return ref
@@ -321,7 +321,9 @@ def simulate(
                 for r, model in quads.items():  # leaders: PX4-like position/velocity loop
                     traj = leader_traj[l_index[r]]
                     assert traj is not None
-                    ref = on_estimate(r, leader_ref(r, traj, ts + 0.5 * dt), dt, _NO_MISS)
+                    ref = on_estimate(
+                        r, leader_ref(r, traj, ts + 0.5 * dt), dt, model.missed_acc_enu_m_s2
+                    )
                     model.step(ref, zero3, dt, quad_limits)
                 for fk, d in dist_k:
                     d_f[fk] = d.accel(ts, stack.pos_enu_m[fk])

@@ -183,21 +183,24 @@ def steady_state_gain(
     return float(k[0, 0]), float(k[0, 1]), float(k[1, 0]), float(k[1, 1])
 
 
+_INS = InsEstimateNoise()  # the defaults live in the scenario schema, documented there
+
+
 @dataclass(frozen=True)
 class InsEstimateParams:
     """A GPS-aided inertial estimate's error (the scenario's ``estimate_noise: {kind: ins}``,
     ``formation.schema.InsEstimateNoise``, documents every field), ENU per axis."""
 
-    gps_hz: float = 8.0
-    gps_pos_sd_m: tuple[float, float, float] = (0.135, 0.2, 0.5)
-    gps_vel_sd_m_s: tuple[float, float, float] = (0.077, 0.06, 0.158)
-    imu_vrw_m_s: tuple[float, float, float] = (0.1075, 0.032, 0.0885)
-    acc_error_sd_m_s2: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    acc_error_tau_s: tuple[float, float, float] = (1.0, 1.0, 1.0)
-    filter_acc_noise_m_s2: tuple[float, float, float] = (1.0, 1.0, 1.0)
-    filter_pos_noise_m: tuple[float, float, float] = (0.9, 0.9, 0.9)
-    filter_vel_noise_m_s: tuple[float, float, float] = (0.4, 0.4, 0.4)
-    output_tau_s: float = 0.25
+    gps_hz: float = _INS.gps_hz
+    gps_pos_sd_m: tuple[float, float, float] = _INS.gps_pos_sd_m
+    gps_vel_sd_m_s: tuple[float, float, float] = _INS.gps_vel_sd_m_s
+    imu_vrw_m_s: tuple[float, float, float] = _INS.imu_vrw_m_s
+    acc_error_sd_m_s2: tuple[float, float, float] = _INS.acc_error_sd_m_s2
+    acc_error_tau_s: tuple[float, float, float] = _INS.acc_error_tau_s
+    filter_acc_noise_m_s2: tuple[float, float, float] = _INS.filter_acc_noise_m_s2
+    filter_pos_noise_m: tuple[float, float, float] = _INS.filter_pos_noise_m
+    filter_vel_noise_m_s: tuple[float, float, float] = _INS.filter_vel_noise_m_s
+    output_tau_s: float = _INS.output_tau_s
 
 
 class InsEstimate:

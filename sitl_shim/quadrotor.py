@@ -120,6 +120,9 @@ class Model(Protocol):
     roll_rad: float
     pitch_rad: float
     yaw_rad: float
+    #: believed − true thrust acceleration of the last step [ENU], which an inertial estimate
+    #: cannot see (``sitl_shim.estimate.InsEstimate``); zero without attitude errors
+    missed_acc_enu_m_s2: tuple[float, float, float]
 
     def step(self, ref: Reference, dist_enu_m_s2: FloatArray, dt_s: float, lim: Limits) -> None: ...
 
@@ -180,6 +183,8 @@ def limit_accel(a_enu_m_s2: FloatArray, lim: Limits) -> FloatArray:
 
 class IdealModel:
     """The paper's model (see module docstring)."""
+
+    missed_acc_enu_m_s2 = (0.0, 0.0, 0.0)  # no attitude errors: an estimate misses nothing
 
     def __init__(self, pos_enu_m: FloatArray, yaw_rad: float = 0.0) -> None:
         self.pos_enu_m = np.array(pos_enu_m, dtype=float)
@@ -316,6 +321,8 @@ class IdealModel:
 
 class QuadrotorModel:
     """A multirotor under PX4-like position/velocity control (see module docstring)."""
+
+    missed_acc_enu_m_s2 = (0.0, 0.0, 0.0)  # no attitude errors (``Px4SihModel`` has them)
 
     def __init__(
         self, pos_enu_m: FloatArray, params: QuadrotorParams | None = None, yaw_rad: float = 0.0

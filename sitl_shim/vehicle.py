@@ -153,7 +153,6 @@ def ned_to_enu(v: FloatArray) -> FloatArray:
 _NAN3 = (math.nan, math.nan, math.nan)
 _ZERO3 = np.zeros(3)  # shared: no disturbance (read-only)
 _ZERO3.flags.writeable = False
-_ZERO_MISSED = (0.0, 0.0, 0.0)  # a model without attitude errors: the estimator misses nothing
 
 
 def _nan3() -> FloatArray:
@@ -740,7 +739,7 @@ class Vehicle:
         self._update_nav(now_s)
         m = self.model
         if self.estimate is not None:
-            self.estimate.step(dt_s, getattr(m, "missed_acc_enu_m_s2", _ZERO_MISSED))
+            self.estimate.step(dt_s, m.missed_acc_enu_m_s2)
         ref = self._reference()
         self._last_ref = ref
         if ref is not None:

@@ -63,8 +63,14 @@ from numpy.typing import NDArray
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from formation.scenario import load_yaml
-from formation.schema import EkfEstimateNoise, InsEstimateNoise, Px4SihDynamics
-from sitl_shim.estimate import EstimateError, EstimateErrorParams, InsEstimate, InsEstimateParams
+from formation.schema import KINDS, Px4SihDynamics
+from sitl_shim.estimate import (
+    EstimateErrorParams,
+    InsEstimateParams,
+    estimate_params_of,
+    make_estimate,
+    reference_on_estimate,
+)
 from sitl_shim.px4_sih import Px4SihModel, Px4SihParams
 from sitl_shim.quadrotor import Limits, Reference
 from tools.px4.record_responses import _corr_time, _nearest, _seg, _tilt_acc_ne, _yaw, load
@@ -488,18 +494,14 @@ def fly_hold(
     PX4's position loop closed on its estimate as the shim closes it (``Vehicle._on_estimate``:
     the setpoint shifted by −error, the velocity target by −velocity error); HOLD_KEYS."""
     m = Px4SihModel(np.array([0.0, 0.0, 10.0]), params, seed=(1, seed))
-    rng = np.random.default_rng([1, seed, 0xE5])
-    est: EstimateError | InsEstimate = (
-        InsEstimate(estimate, rng)
-        if isinstance(estimate, InsEstimateParams)
-        else EstimateError(estimate, rng)
-    )
+    est = make_estimate(estimate, (1,), seed)  # as a shim vehicle of sysid ``seed`` seeds it
     sp = np.array([0.0, 0.0, 10.0])
+    hold = Reference(pos_m=sp)
     rows = []
     every = max(1, round(0.032 / dt_s))  # PX4's estimate rate in the recording (~30 Hz)
     for i in range(round((settle_s + duration_s) / dt_s)):
         est.step(dt_s, m.missed_acc_enu_m_s2)
-        m.step(Reference(pos_m=sp - est.pos_enu_m, vel_m_s=-est.vel_enu_m_s), _ZERO3, dt_s, lim)
+        m.step(reference_on_estimate(hold, est.pos_enu_m, est.vel_enu_m_s), _ZERO3, dt_s, lim)
         if i % every == 0 and i * dt_s >= settle_s:
             rows.append(np.concatenate([m.pos_enu_m - sp, est.pos_enu_m, est.vel_enu_m_s]))
     r = np.array(rows)
@@ -523,10 +525,10 @@ def profile_from_conditions(
     doc = load_yaml(path)
     dyn = Px4SihDynamics(**{k: v for k, v in doc["dynamics"].items() if k != "kind"})
     en = dict(doc.get("estimate_noise") or {"kind": "ekf"})
-    kind = en.pop("kind")
-    if kind == "ins":
-        return Px4SihParams(**dyn.params()), InsEstimateParams(**InsEstimateNoise(**en).params())
-    return Px4SihParams(**dyn.params()), EstimateErrorParams(**EkfEstimateNoise(**en).params())
+    est = estimate_params_of(KINDS["estimate_noise"][en.pop("kind")](**en))  # type: ignore[arg-type]
+    if est is None:
+        raise ValueError(f"{path}: estimate_noise kind none has nothing to fly on")
+    return Px4SihParams(**dyn.params()), est
 
 
 def fit_ins(
