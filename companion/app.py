@@ -26,7 +26,14 @@ from companion.core import CompanionCore, Outbox, Publication
 from companion.mavlink_codec import MavlinkSigning
 from companion.signing import TimestampFile
 from companion.transport import LinkError, MavlinkStream, open_stream
-from formation.mqtt import BrokerSpec, direct_messages, is_refusal, no_delay, refusal_text
+from formation.mqtt import (
+    BrokerSpec,
+    direct_messages,
+    is_refusal,
+    no_delay,
+    raise_if_cancelling,
+    refusal_text,
+)
 from formation.scenario import Scenario
 
 log = logging.getLogger("companion")
@@ -209,6 +216,7 @@ class CompanionApp:
         t = core.topics
         backoff = 0.2
         while True:
+            raise_if_cancelling()  # a cancellation an aiomqtt wait swallowed (formation.mqtt)
             try:
                 async with aiomqtt.Client(
                     **self.broker.client_kwargs(),
@@ -234,6 +242,7 @@ class CompanionApp:
                     log.info("MQTT connected to %s", self.broker.describe())
                     backoff = 0.2
                     self.mqtt_connected.set()
+                    raise_if_cancelling()
                     pub = asyncio.create_task(self._publisher(client))
                     try:
                         await self._receive(client)
@@ -310,6 +319,7 @@ class CompanionApp:
             except aiomqtt.MqttError as exc:
                 self.mqtt_dropped += 1
                 log.warning("MQTT publish to %s failed: %s", p.topic, exc)
+            raise_if_cancelling()  # a cancellation the publish's wait swallowed
 
     @property
     def stuck(self) -> bool:

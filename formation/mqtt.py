@@ -350,6 +350,20 @@ def publish_packets(batch: Sequence[tuple[str, bytes]]) -> bytes:
     return bytes(out)
 
 
+def raise_if_cancelling() -> None:
+    """Raise ``CancelledError`` if the running task has been asked to stop.
+
+    On Python 3.11 ``asyncio.wait_for``, which every aiomqtt publish and subscribe awaits
+    through, returns the result instead of raising when its task is cancelled in the same
+    loop turn as the awaited operation completes (CPython gh-86296, fixed in 3.12). The
+    cancellation is then lost, and a loop that goes back to waiting on its queue never ends:
+    ``sitl-shim`` sometimes ignored SIGTERM this way, its publisher stuck on an empty queue.
+    Call this after such an await in any loop that is stopped by cancelling it."""
+    task = asyncio.current_task()
+    if task is not None and task.cancelling():
+        raise asyncio.CancelledError
+
+
 async def publish_batch(client: Any, batch: Sequence[tuple[str, bytes]]) -> None:
     """Publish QoS-0 ``(topic, payload)`` messages in order, written to the socket together.
 
@@ -360,7 +374,8 @@ async def publish_batch(client: Any, batch: Sequence[tuple[str, bytes]]) -> None
     message is published by paho in turn, inside Linux TCP_CORK, which is released once the
     last is written (one bearing frame per vehicle per step went out as one segment each,
     every one a loopback delivery and a broker wakeup). Both put the same bytes on the wire.
-    ``aiomqtt.MqttError`` as ``client.publish`` raises it."""
+    ``aiomqtt.MqttError`` as ``client.publish`` raises it; ``CancelledError`` if the task was
+    cancelled meanwhile, even when the write was confirmed (``raise_if_cancelling``)."""
     if not batch:
         return
     import aiomqtt
@@ -381,6 +396,7 @@ async def publish_batch(client: Any, batch: Sequence[tuple[str, bytes]]) -> None
                 raise aiomqtt.MqttCodeError(rc, "Could not publish message")
             if not info.is_published():
                 await client._wait_for(confirmation.wait(), timeout=None)
+        raise_if_cancelling()
         return
     corked = len(batch) > 1 and _cork(paho.socket(), True)
     try:
@@ -393,6 +409,7 @@ async def publish_batch(client: Any, batch: Sequence[tuple[str, bytes]]) -> None
     finally:
         if corked:
             _cork(paho.socket(), False)
+    raise_if_cancelling()
 
 
 def _packets_supported(client: Any, paho: Any, paho_mqtt: Any) -> bool:

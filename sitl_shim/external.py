@@ -183,7 +183,7 @@ async def run_external(
     mqtt = MqttPublisher(b.host, b.port, f"sitl-shim-px4-{world.fleet}", spec=b)
     loop = asyncio.get_running_loop()
     links: dict[int, tuple[asyncio.DatagramTransport, MavlinkCodec]] = {}
-    mqtt_task = asyncio.create_task(mqtt.run(), name="external-mqtt")
+    mqtt.start()
     frames = 0
     try:
         for vid, inst in options.instances.items():
@@ -266,12 +266,7 @@ async def run_external(
             write_npz_atomic(options.record_path, record.arrays())
         for tr, _ in links.values():
             tr.close()
-        deadline = time.monotonic() + 0.5
-        while mqtt.connected and mqtt.pending() and time.monotonic() < deadline:
-            await asyncio.sleep(0.01)
-        mqtt_task.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await mqtt_task
+        await mqtt.close()  # queued frames get a moment to leave
     return {"frames": frames, "truth": dict(tracker.stats), "mqtt": dict(mqtt.stats)}
 
 

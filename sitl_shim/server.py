@@ -34,7 +34,14 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from formation.errors import ConfigError
-from formation.mqtt import BrokerSpec, is_refusal, no_delay, publish_batch, refusal_text
+from formation.mqtt import (
+    BrokerSpec,
+    is_refusal,
+    no_delay,
+    publish_batch,
+    raise_if_cancelling,
+    refusal_text,
+)
 from formation.rotations import dcm_from_euler
 from formation.scenario import Agent, Scenario
 from sitl_shim.clock import SimClock, missing_answers
@@ -180,6 +187,7 @@ class MqttPublisher:
         self.connected = False
         self._q: asyncio.Queue[tuple[str, bytes]] = asyncio.Queue(max_queue)
         self.stats = {"published": 0, "dropped": 0, "connects": 0, "errors": 0}
+        self._task: asyncio.Task[None] | None = None
 
     def publish(self, topic: str, payload: bytes) -> bool:
         if not self.connected:
@@ -195,6 +203,29 @@ class MqttPublisher:
     def pending(self) -> int:
         return self._q.qsize()
 
+    async def close(self, drain_s: float = 0.5, timeout_s: float = 3.0) -> bool:
+        """Give queued messages ``drain_s`` to leave, then cancel the task ``start`` made,
+        waiting at most ``timeout_s`` for it to end: False (logged) if it did not."""
+        task = self._task
+        if task is None:
+            return True
+        deadline = time.monotonic() + drain_s
+        while self.connected and self.pending() and time.monotonic() < deadline:
+            await asyncio.sleep(0.01)
+        task.cancel()
+        done, _ = await asyncio.wait({task}, timeout=timeout_s)
+        if not done:
+            log.warning("MQTT publisher did not stop within %.0f s of its cancellation", timeout_s)
+            return False
+        with contextlib.suppress(asyncio.CancelledError, Exception):
+            task.result()
+        return True
+
+    def start(self) -> asyncio.Task[None]:
+        """``run`` as a task of the running loop, which ``close`` stops."""
+        self._task = asyncio.create_task(self.run(), name=f"mqtt-{self.identifier}")
+        return self._task
+
     def _drop_queued(self) -> None:
         while not self._q.empty():
             self._q.get_nowait()
@@ -204,6 +235,7 @@ class MqttPublisher:
         """Connect, publish, reconnect; runs until cancelled."""
         backoff_s = 0.1
         while True:
+            raise_if_cancelling()  # a cancellation an aiomqtt wait swallowed (formation.mqtt)
             try:
                 async with aiomqtt.Client(
                     **self.spec.client_kwargs(),
@@ -369,7 +401,6 @@ class Shim:
         stop = stop or asyncio.Event()
         o = self.options
         wall0 = time.monotonic()
-        mqtt_task: asyncio.Task[None] | None = None
         try:
             top = max(a.instance for a in self.world.agents)  # the world's: partitions agree
             off = local_offset(top)
@@ -383,7 +414,7 @@ class Shim:
                 )
                 self.endpoints[a.id].follow_peer = o.follow_peer
             if o.mqtt:
-                mqtt_task = asyncio.create_task(self.mqtt.run(), name="sitl-shim-mqtt")
+                self.mqtt.start()
                 if self.remote is not None:
                     self.truth_feed = TruthFeed(
                         self.mqtt.spec,
@@ -417,14 +448,7 @@ class Shim:
                 ep.close()
             if self.truth_feed is not None:
                 await asyncio.to_thread(self.truth_feed.stop)
-            if mqtt_task is not None:
-                # give queued frames a moment to leave, then stop
-                deadline = time.monotonic() + 0.5
-                while self.mqtt.connected and self.mqtt.pending() and (time.monotonic() < deadline):
-                    await asyncio.sleep(0.01)
-                mqtt_task.cancel()
-                with contextlib.suppress(asyncio.CancelledError):
-                    await mqtt_task
+            await self.mqtt.close()  # queued frames get a moment to leave
         return self.summary(time.monotonic() - wall0)
 
     def summary(self, wall_s: float = 0.0) -> ShimSummary:
