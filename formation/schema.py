@@ -120,6 +120,9 @@ class Px4SihDynamics(Spec):
 
     kind: Literal["px4_sih"] = "px4_sih"
     tau_xy_s: Pos = 0.17  # [s] lag of the horizontal acceleration (attitude) response
+    # [s] dead time before it: PX4's tilt starts to move that long after the setpoint. Rough
+    # commands tell a delay and a lag apart, a step hardly does (docs/px4-observations.md (p))
+    delay_xy_s: Annotated[float, BeforeValidator(_number), Field(ge=0, le=0.5)] = 0.0
     tau_z_s: Pos = 0.075  # [s] lag of the vertical acceleration (thrust) response
     drag_per_s: NonNeg = 0.996  # [1/s] linear drag per axis (SIH_KDV / mass)
     tilt_error_sd_m_s2: NonNeg = 0.196  # [m/s²] g·tilt error of the attitude estimate: wander

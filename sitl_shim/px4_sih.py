@@ -33,6 +33,7 @@ Roll and pitch follow the true thrust direction (what a camera on the airframe s
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, fields
 
 import numpy as np
@@ -58,6 +59,7 @@ class Px4SihParams:
     their meaning: ``formation.schema.Px4SihDynamics``)."""
 
     tau_xy_s: float = _FIT.tau_xy_s
+    delay_xy_s: float = _FIT.delay_xy_s
     tau_z_s: float = _FIT.tau_z_s
     drag_per_s: float = _FIT.drag_per_s
     tilt_error_sd_m_s2: float = _FIT.tilt_error_sd_m_s2
@@ -76,7 +78,8 @@ class Px4SihParams:
         for name in ("tau_xy_s", "tau_z_s", "tilt_error_tau_s"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"Px4SihParams.{name}: expected > 0")
-        for name in ("drag_per_s", "tilt_error_sd_m_s2", "tilt_bias_sd_m_s2", "yaw_error_sd_deg"):
+        names = ("drag_per_s", "tilt_error_sd_m_s2", "tilt_bias_sd_m_s2", "yaw_error_sd_deg")
+        for name in (*names, "delay_xy_s"):
             if getattr(self, name) < 0:
                 raise ValueError(f"Px4SihParams.{name}: expected ≥ 0")
         if self.hover_bias_sd_m_s2 < 0:
@@ -87,6 +90,7 @@ class Px4SihParams:
         """The same profile without its random errors (the deterministic mean response)."""
         return Px4SihParams(
             tau_xy_s=self.tau_xy_s,
+            delay_xy_s=self.delay_xy_s,
             tau_z_s=self.tau_z_s,
             drag_per_s=self.drag_per_s,
             tilt_error_sd_m_s2=0.0,
@@ -133,9 +137,28 @@ class Px4SihModel(QuadrotorModel):
         self._alpha_dt = math.nan
         self._alpha = np.zeros(3)
         self._alpha_l = (0.0, 0.0, 0.0)
+        # the horizontal commands of the last delay_xy_s: (time, east, north), oldest first
+        self._t_s = 0.0
+        self._pending: deque[tuple[float, float, float]] = deque()
+        self._held_xy: tuple[float, float] | None = None
         #: believed − true thrust acceleration of the last step [ENU]: what the attitude errors
         #: do, which the accelerometer cannot tell apart (``sitl_shim.estimate.InsEstimate``)
         self.missed_acc_enu_m_s2 = (0.0, 0.0, 0.0)
+
+    def _delayed_xy(self, a0: float, a1: float, dt_s: float) -> tuple[float, float]:
+        """The horizontal command of ``delay_xy_s`` ago (held between steps; before the first
+        is that old, the thrust the vehicle started with)."""
+        self._t_s += dt_s
+        q = self._pending
+        q.append((self._t_s, a0, a1))
+        due = self._t_s - self.sih.delay_xy_s + 1e-9
+        while q and q[0][0] <= due:
+            _, b0, b1 = q.popleft()
+            self._held_xy = (b0, b1)
+        if self._held_xy is None:
+            h = self.thrust_acc_enu_m_s2
+            self._held_xy = (float(h[0]), float(h[1]))
+        return self._held_xy
 
     def true_accel_from_thrust(self, thrust_enu_m_s2: FloatArray) -> FloatArray:
         """What the commanded (estimated-frame) thrust acceleration does in the true frame:
@@ -154,6 +177,8 @@ class Px4SihModel(QuadrotorModel):
         p = self.sih
         self.tilt_error.step(dt_s)
         if ref.motors_off:
+            self._pending.clear()
+            self._held_xy = None
             self.cmd_acc_enu_m_s2 = np.array([0.0, 0.0, -G_M_S2])
             self.thrust_acc_enu_m_s2 = self.cmd_acc_enu_m_s2.copy()
             a = self.cmd_acc_enu_m_s2 - p.drag_per_s * self.vel_enu_m_s
@@ -167,11 +192,12 @@ class Px4SihModel(QuadrotorModel):
                 a_z = 1.0 - math.exp(-dt_s / p.tau_z_s)
                 self._alpha, self._alpha_dt = np.array([a_xy, a_xy, a_z]), dt_s
                 self._alpha_l = (a_xy, a_xy, a_z)
+            c0, c1 = self._delayed_xy(a_cmd[0], a_cmd[1], dt_s) if p.delay_xy_s else a_cmd[:2]
             # per axis on floats, unrolled: the operations of the array form, bit for bit
             l0, l1, l2 = self._alpha_l
             h0, h1, h2 = self.thrust_acc_enu_m_s2.tolist()
-            h0 = h0 + l0 * (a_cmd[0] - h0)
-            h1 = h1 + l1 * (a_cmd[1] - h1)
+            h0 = h0 + l0 * (c0 - h0)
+            h1 = h1 + l1 * (c1 - h1)
             h2 = h2 + l2 * (a_cmd[2] - h2)
             self.thrust_acc_enu_m_s2 = np.array((h0, h1, h2))
             e0, e1 = self.tilt_error.value.tolist()

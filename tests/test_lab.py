@@ -244,9 +244,7 @@ def test_the_leaders_fly_with_the_scenarios_px4_gains() -> None:
     quad = {"kind": "quadrotor", "tau_s": 0.12, "drag_per_s": 0.15}
     firm = simulate(small(dynamics=quad, rates=PX4_RATES, duration_s=10.0), "sta")
     soft = simulate(
-        small(
-            dynamics=quad, rates=PX4_RATES, duration_s=10.0, px4_params={"MPC_XY_P": 0.1}
-        ),
+        small(dynamics=quad, rates=PX4_RATES, duration_s=10.0, px4_params={"MPC_XY_P": 0.1}),
         "sta",
     )
     assert _leader_error_rms(soft) > 1.5 * _leader_error_rms(firm)

@@ -35,6 +35,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+import yaml
 
 from formation.scenario import load_yaml
 from formation.schema import EkfEstimateNoise
@@ -61,14 +62,17 @@ SIH_EKF_PROFILE = load_yaml(ROOT / "configs" / "conditions" / "px4-sih-ekf-profi
 #: recording → (the profile's dynamics parameters, its estimate-noise parameters, the segment
 #: its tilt wander is fitted in: the hover for the default profile, zero acceleration for
 #: px4-sih-ekf's, whose per-boot tilt bias is nearly gone so the wander drives the followers)
-Case = tuple[Path, dict[str, Any], dict[str, Any], str]
+#: and the recording of formation commands flown open loop its lag and dead time come from
+Case = tuple[Path, dict[str, Any], dict[str, Any], str, Path | None]
+REPLAY = RECORDING.with_name("responses-v1.16.0-sih-ekf-replay.npz")
 CASES: dict[str, Case] = {
-    "default-ekf2": (RECORDING, {}, {}, "ekf_hover"),
+    "default-ekf2": (RECORDING, {}, {}, "ekf_hover", None),
     "px4-sih-ekf": (
         RECORDING.with_name("responses-v1.16.0-sih-ekf.npz"),
         {k: v for k, v in SIH_EKF_PROFILE["dynamics"].items() if k != "kind"},
         dict(SIH_EKF_PROFILE["estimate_noise"]),
         "zero_accel",
+        REPLAY,
     ),
 }
 
@@ -85,7 +89,7 @@ def recorded(case: Case) -> dict[str, dict[str, float]]:
 
 @pytest.fixture(scope="module")
 def flown(case: Case) -> dict[str, dict[str, float]]:
-    path, dyn, _, _ = case
+    path, dyn, _, _, _ = case
     v0 = recorded_initial_velocities(path)
     params = Px4SihParams(**dyn)
     out = profile_numbers(params, seeds=32, v0=v0, experiments=("north", "up"))
@@ -94,8 +98,8 @@ def flown(case: Case) -> dict[str, dict[str, float]]:
 
 
 def test_the_fit_script_reproduces_the_profile(case: Case) -> None:
-    path, dyn, est, wander = case
-    f = fit(path, wander)
+    path, dyn, est, wander, replay = case
+    f = fit(path, wander, replay)
     profile = Px4SihParams(**dyn)
     for name, value in f["params"].items():
         assert getattr(profile, name) == pytest.approx(value, rel=0.02, abs=1e-3), name
@@ -143,6 +147,24 @@ def test_noiseless_step_response_is_drag_and_lag_exactly() -> None:
         want = (1 - (math.exp(-k * t) - k * tau * math.exp(-t / tau)) / (1 - k * tau)) / k
         assert r[t][1][1] == pytest.approx(want, abs=2e-3)
         assert r[t][1][0] == pytest.approx(0.0, abs=1e-12)
+
+
+@pytest.mark.parametrize("dt_s", [0.001, 0.004, 0.01])
+def test_a_dead_time_shifts_that_response_by_itself(dt_s: float) -> None:
+    """With ``delay_xy_s`` the horizontal answer is the same curve ``delay_xy_s`` later (at
+    every step size the shim and the fits use), and nothing moves before it."""
+    from dataclasses import replace
+
+    d = 0.16
+    p = replace(Px4SihParams().noiseless, tau_xy_s=0.02, delay_xy_s=d)
+    r = fly(p, 0, north_step, 3.0 + d, dt_s=dt_s, sample_at=(d - 0.02, 1.0 + d, 3.0 + d))
+    k, tau = p.drag_per_s, p.tau_xy_s
+    assert r[d - 0.02][1][1] == pytest.approx(0.0, abs=1e-12)
+    for t in (1.0, 3.0):
+        want = (1 - (math.exp(-k * t) - k * tau * math.exp(-t / tau)) / (1 - k * tau)) / k
+        assert r[t + d][1][1] == pytest.approx(want, abs=max(2e-3, 2 * dt_s))
+    with pytest.raises(ValueError, match="delay_xy_s"):
+        Px4SihParams(delay_xy_s=-0.1)
 
 
 def test_errors_are_seeded_per_vehicle_and_mirrored() -> None:
@@ -207,3 +229,37 @@ def test_the_former_independent_estimate_error_fails_that_check() -> None:
         want, got = rec["truth_vs_sp"]["mean"][axis], flown["truth_vs_sp"]["mean"][axis]
         assert got < 0.8 * want, ("ENU"[axis], got, want)
         assert flown["corr_est_sp_err"]["mean"][axis] > 0
+
+
+def _replay_rows(tmp_path: Path, **dynamics: float) -> list[dict[str, Any]]:
+    """The replay recording's segments against px4-sih-ekf-profile.yaml with ``dynamics``
+    changed: PX4's and the profile's unexplained acceleration on the same commands."""
+    from tools.px4.follower_residual import replay_residuals
+
+    doc = dict(SIH_EKF_PROFILE)
+    doc["dynamics"] = {**doc["dynamics"], **dynamics}
+    path = tmp_path / "profile.yaml"
+    path.write_text(yaml.safe_dump(doc))
+    return replay_residuals(REPLAY, path, seeds=4)
+
+
+def test_the_profile_explains_what_px4_does_with_formation_commands(tmp_path: Path) -> None:
+    """Followers' commands from ten-PX4 formation runs (the file's gains and gains tuned on the
+    profile, 0.2-1.4 m/s² RMS), flown open loop on one PX4 (the replay recording): with its
+    lag and dead time, the profile leaves as much of PX4's true acceleration unexplained as
+    of its own vehicles' (the tilt wander), on gentle and rough commands alike."""
+    rows = _replay_rows(tmp_path)
+    assert len(rows) == 12
+    for r in rows:
+        for axis in range(2):
+            assert r["px4"][axis] < 1.3 * r["profile"][axis], (r["source"], r["id"], axis, r)
+
+
+def test_a_lag_without_the_dead_time_does_not(tmp_path: Path) -> None:
+    """The profile's former plant, a 0.175 s lag fitted to a step, fails that on the rough
+    commands (PX4 ~2x the profile): why gains tuned on it did not carry over to PX4."""
+    rows = _replay_rows(tmp_path, tau_xy_s=0.175, delay_xy_s=0.0)
+    rough = [r for r in rows if min(r["cmd_rms"]) > 0.5]
+    assert len(rough) == 8
+    ratio = np.mean([r["px4"][a] / r["profile"][a] for r in rough for a in range(2)])
+    assert ratio > 1.5, ratio

@@ -18,6 +18,16 @@
 # runs: v_north 3 s into 1 m/s^2 north 0.952 vs 0.940 m/s, at 6 s 0.059 vs 0.042; v_up at 1 s
 # 0.628 vs 0.597 m/s; 30 s drift 1.73 vs 1.91 m (tests/test_px4_sih_profile.py).
 #
+# tau_xy_s / delay_xy_s: fitted by tools/px4/fit_profile.py --replay
+# tests/data/px4/responses-v1.16.0-sih-ekf-replay.npz (tools/px4/record_responses.py --segments
+# accel_replay: 6 followers' commands from ten-PX4 runs of paper10-px4-wide, 4 with gains tuned
+# on this profile, 2 with the file's, flown open loop on one PX4; 2 runs, 2026-12-17, load
+# 0.2-1.9). PX4's tilt answers ~0.16 s after the setpoint, then fast: a step fits the former
+# 0.175 s lag as well, but the rough commands leave 0.15-0.27 m/s^2 of PX4's true acceleration
+# unexplained by that lag and 0.06-0.17 by this dead time, the profile's own tilt wander being
+# 0.09-0.16 (docs/px4-observations.md (p)). The steps and the holds above are unchanged by it
+# (firm hold truth 0.143 / 0.083 / 0.209 m).
+#
 # estimate_noise: kind ins (sitl_shim.estimate.InsEstimate): the estimate dead-reckons what the
 # attitude errors above do to the vehicle and learns it only from SIH's GPS (8 Hz, its own white
 # noise), as EKF2 does. Its unknowns (the filter's effective acceleration noise, an
@@ -34,7 +44,8 @@
 # The sensors and the bearing noise are not touched; PX4 parameters in the scenario still apply.
 dynamics:
   kind: px4_sih
-  tau_xy_s: 0.175
+  tau_xy_s: 0.02
+  delay_xy_s: 0.16
   tau_z_s: 0.065
   drag_per_s: 0.985
   tilt_error_sd_m_s2: 0.109

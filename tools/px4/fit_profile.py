@@ -7,7 +7,11 @@ this order (each from the part of the recording that shows it best):
   drag_per_s          truth obeys v̇ = c·g·tilt_true − k·v on every horizontal axis of every
                       segment: least squares over all of them (50 Hz, 0.2 s smoothing)
   tau_xy_s            the estimated attitude's g·tilt following the 1 m/s² north step (on and
-                      off): the first-order lag that fits both edges of all runs best
+                      off): the first-order lag that fits both edges of all runs best; or, with
+  delay_xy_s          --replay REC, a lag and a dead time: the pair of a grid under which a
+                      follower's formation commands flown open loop on PX4 leave the least
+                      true acceleration unexplained (tools/px4/follower_residual.py); a step
+                      hardly tells the two apart, rough commands do
   tau_z_s             truth v_up in the 1 m/s² up step, simulated from each run's initial
                       velocity with that run's hover bias: the lag that fits best
   tilt_bias_sd_m_s2   estimated − true g·tilt (N, E) averaged per run over all its segments: the
@@ -27,7 +31,8 @@ examples:
   tools/px4/fit_profile.py                      # fit, compare, print
   tools/px4/fit_profile.py --json out/fit.json  # also write the numbers
   tools/px4/fit_profile.py --wander zero_accel \
-      --recording tests/data/px4/responses-v1.16.0-sih-ekf.npz
+      --recording tests/data/px4/responses-v1.16.0-sih-ekf.npz \
+      --replay tests/data/px4/responses-v1.16.0-sih-ekf-replay.npz
                       # PX4 with conditions/px4-sih-ekf.yaml's EKF2 (px4-sih-ekf-profile.yaml)
   tools/px4/fit_profile.py --wander zero_accel \
       --recording tests/data/px4/responses-v1.16.0-sih-ekf.npz \
@@ -261,18 +266,36 @@ def fit_estimate_error(meta: dict[str, Any]) -> dict[str, list[float]]:
     }
 
 
-def fit(path: Path = RECORDING, wander: str = "ekf_hover") -> dict[str, Any]:
+#: the grid of (lag, dead time) a replay recording is fitted on (``fit_plant``)
+REPLAY_TAUS = (0.02, 0.035, 0.05, 0.075, 0.1, 0.125, 0.15, 0.175, 0.2)
+REPLAY_DELAYS = tuple(round(0.02 * k, 2) for k in range(11))
+
+
+def fit(
+    path: Path = RECORDING, wander: str = "ekf_hover", replay: Path | None = None
+) -> dict[str, Any]:
     """All the fitted parameters (``params``: the ``Px4SihParams`` fields) and side numbers;
-    ``wander``: the segment the tilt error's wander is fitted in (``fit_attitude_errors``)."""
+    ``wander``: the segment the tilt error's wander is fitted in (``fit_attitude_errors``);
+    ``replay``: a recording of formation commands flown open loop (``accel_replay``), from
+    which the horizontal lag and dead time are fitted instead of from the north step."""
     meta, runs = load(path)
     drag = fit_drag(meta, runs)
     k = drag["drag_per_s"]
     tau_xy = fit_tau_xy(meta, runs)
+    delay_xy = 0.0
+    replay_table: dict[str, float] = {}
+    if replay is not None:
+        from tools.px4.follower_residual import fit_plant
+
+        plant, table = fit_plant(replay, REPLAY_TAUS, REPLAY_DELAYS, k)
+        tau_xy, delay_xy = plant.tau_s, plant.delay_s
+        replay_table = {f"{t:g}/{d:g}": round(v, 4) for (t, d), v in table.items()}
     hb = fit_hover_bias(meta, runs, k)
     tau_z = fit_tau_z(meta, runs, k, hb)
     att = fit_attitude_errors(meta, runs, wander)
     params = {
         "tau_xy_s": round(tau_xy, 3),
+        "delay_xy_s": round(delay_xy, 3),
         "tau_z_s": round(tau_z, 3),
         "drag_per_s": round(k, 3),
         "tilt_error_sd_m_s2": round(att["tilt_error_sd_m_s2"], 3),
@@ -285,6 +308,8 @@ def fit(path: Path = RECORDING, wander: str = "ekf_hover") -> dict[str, Any]:
     return {
         "recording": str(path.relative_to(ROOT) if path.is_relative_to(ROOT) else path),
         "wander_segment": wander,
+        "replay": None if replay is None else str(replay),
+        "replay_unexplained_m_s2": replay_table,  # lag/delay → mean unexplained RMS
         "params": params,
         "estimate_noise": fit_estimate_error(meta),
         "thrust_gain": drag["thrust_gain"],
@@ -612,6 +637,14 @@ def main(argv: list[str] | None = None) -> int:
         help="segment the tilt error's wander is fitted in: the 60 s position hold (the default "
         "profile's) or the 30 s of zero acceleration, which is how followers fly",
     )
+    ap.add_argument(
+        "--replay",
+        type=Path,
+        default=None,
+        metavar="RECORDING",
+        help="fit the horizontal lag and dead time to this recording's accel_replay segments "
+        "(formation commands flown open loop: tools/px4/record_responses.py --replay)",
+    )
     ap.add_argument("--json", type=Path, help="also write the numbers here")
     ap.add_argument(
         "--hold",
@@ -637,7 +670,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.fit_ins and not args.hold:
         ap.error("--fit-ins needs at least one --hold RECORDING")
-    f = fit(args.recording, args.wander)
+    f = fit(args.recording, args.wander, args.replay)
     params = Px4SihParams(**f["params"])
     ours = profile_numbers(params, args.seeds, recorded_initial_velocities(args.recording))
     rec = recorded_numbers(args.recording)

@@ -12,6 +12,10 @@ segments (setpoints at 50 Hz, LOCAL_NED):
   zero_accel    acceleration only (3135): 0 for 30 s (drift)
   pos_vel_line  position + velocity (3520) along a line north at 0.1 m/s for 20 s
   vel_only      velocity only (3527): 0.1 m/s north for 20 s
+  accel_replay  acceleration only (3135): a formation follower's own commands, open loop, one
+                segment per --replay RUN:ID (the companion record of a fleet run), --replay-s
+                long from 5 s into its formation (tools/px4/follower_residual.py --recording
+                compares what PX4 did with them to what the profile does)
 
 Every segment starts after at least --settle s of position hold at its start point and carries a
 --preroll s of that hold in the recording. Recorded at the rate PX4 sends them: SIH truth
@@ -32,6 +36,8 @@ examples:
   tools/px4/record_responses.py --runs 1 --segments accel_north,accel_up --out /tmp/a.npz
   tools/px4/record_responses.py --netns --runs 4     # own network namespace (needs root)
   tools/px4/record_responses.py --summary tests/data/px4/responses-v1.16.0.npz
+  tools/px4/record_responses.py --runs 1 --segments accel_replay --replay out/RUN:5 \
+      --replay out/RUN:7 --conditions configs/conditions/px4-sih-ekf.yaml --out /tmp/r.npz
 """
 
 from __future__ import annotations
@@ -79,6 +85,7 @@ SEGMENTS = (
     "zero_accel",
     "pos_vel_line",
     "vel_only",
+    "accel_replay",
 )
 SETPOINT_HZ = 50.0
 Vec3 = tuple[float, float, float]
@@ -220,7 +227,7 @@ def fly_run(
         f.wait(lambda: abs(est_enu(f)[2] - args.alt) < 0.3, 30.0)
         f.pump(args.settle)
         segments: list[dict[str, Any]] = []
-        for name in args.segments:
+        for name, replay in plan_segments(args):
             if f.state.mode != "OFFBOARD":
                 log(f"run {run}: mode {f.state.mode} before {name}: re-entering OFFBOARD")
                 f.set_mode(6, 0)
@@ -243,7 +250,9 @@ def fly_run(
                 "truth_v_enu_at_start": [t.vy * 0.01, t.vx * 0.01, -t.vz * 0.01],
                 "phases": [],
             }
-            fly_segment(f, rec, name, start, seg, args)
+            if replay is not None:
+                seg["replay"] = {"source": replay.source, "id": replay.vid, "t0_s": replay.t0_s}
+            fly_segment(f, rec, name, start, seg, args, replay)
             seg["t_end"] = rec.boot_now()
             seg["mode_at_end"] = f.state.mode
             segments.append(seg)
@@ -269,6 +278,45 @@ def fly_run(
         "wall_s": t_stop - px4.t_start,
     }
     return arrays, meta
+
+
+class Replay:
+    """A follower's acceleration commands from a fleet run (its companion record): ENU
+    m/s², held between frames, from ``t0_s`` (5 s into the formation) for ``duration_s``."""
+
+    def __init__(self, spec: str, duration_s: float) -> None:
+        run, sep, vid = spec.rpartition(":")
+        if not sep or not vid.isdigit():
+            raise ValueError(f"--replay: expected RUN_DIR:ID, got {spec!r}")
+        self.source, self.vid = run, int(vid)
+        recs = sorted(Path(run).rglob(f"companion-{self.vid}.npz"))
+        metas = sorted(Path(run).rglob("run.json"))
+        if not recs or not metas:
+            raise ValueError(f"--replay: {run} has no companion-{self.vid}.npz and run.json")
+        c = np.load(recs[0], allow_pickle=True)
+        t, a = np.asarray(c["t_s"], float), np.asarray(c["accel_cmd_enu"], float)
+        self.t0_s = float(json.loads(metas[0].read_text())["t0_s"]) + 5.0
+        keep = (t >= self.t0_s) & (t <= self.t0_s + duration_s) & np.isfinite(a).all(axis=1)
+        if keep.sum() < 50:
+            raise ValueError(f"--replay: {recs[0]} has no {duration_s:g} s of formation commands")
+        self.t_s, self.acc = t[keep] - self.t0_s, a[keep]
+        self.duration_s = min(duration_s, float(self.t_s[-1]))
+
+    def at(self, s: float) -> Vec3:
+        k = int(np.clip(np.searchsorted(self.t_s, s, side="right") - 1, 0, len(self.t_s) - 1))
+        a = self.acc[k]
+        return (float(a[0]), float(a[1]), float(a[2]))
+
+
+def plan_segments(args: argparse.Namespace) -> list[tuple[str, Replay | None]]:
+    """The segments in order, ``accel_replay`` once per --replay."""
+    out: list[tuple[str, Replay | None]] = []
+    for name in args.segments:
+        if name == "accel_replay":
+            out += [(name, r) for r in args.replays]
+        else:
+            out.append((name, None))
+    return out
 
 
 def wait_still(f: Flight, v_max: float, hold_s: float, timeout_s: float) -> bool:
@@ -297,6 +345,7 @@ def fly_segment(
     start: tuple[float, float, float],
     seg: dict[str, Any],
     args: argparse.Namespace,
+    replay: Replay | None = None,
 ) -> None:
     def phase(label: str, fn: Callable[[float], Any], dur: float, **info: Any) -> None:
         t_start = rec.boot_now()
@@ -367,6 +416,14 @@ def fly_segment(
     elif name == "vel_only":
         v = (0.0, 0.1, 0.0)
         phase("vel", lambda t: rec.setpoint(MASK_VEL, vel=v), 20.0, type_mask=MASK_VEL, vel_enu=v)
+    elif name == "accel_replay" and replay is not None:
+        t_boot0 = rec.boot_now()
+        phase(
+            "replay",
+            lambda t: rec.setpoint(MASK_ACCEL, acc=replay.at(rec.boot_now() - t_boot0)),
+            replay.duration_s,
+            type_mask=MASK_ACCEL,
+        )
     else:
         raise ValueError(f"unknown segment {name!r}")
 
@@ -756,8 +813,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--runs", type=int, default=4, help="runs (fresh PX4 instance each)")
     ap.add_argument(
         "--segments",
-        default=",".join(SEGMENTS),
-        help=f"comma-separated subset of {','.join(SEGMENTS)}",
+        default=",".join(s for s in SEGMENTS if s != "accel_replay"),
+        help=f"comma-separated subset of {','.join(SEGMENTS)} (default: all but accel_replay)",
     )
     ap.add_argument("--alt", type=float, default=10.0, help="working altitude [m] (estimate)")
     ap.add_argument("--settle", type=float, default=6.0, help="position hold before a segment [s]")
@@ -786,6 +843,14 @@ def main(argv: list[str] | None = None) -> int:
         help="also set the px4_params of this condition file (e.g. "
         "configs/conditions/px4-sih-ekf.yaml); --param wins over it",
     )
+    ap.add_argument(
+        "--replay",
+        action="append",
+        default=[],
+        metavar="RUN_DIR:ID",
+        help="accel_replay: fly follower ID's commands from this fleet run, repeatable",
+    )
+    ap.add_argument("--replay-s", type=float, default=20.0, help="accel_replay length [s]")
     ap.add_argument("--netns", action="store_true", help="run in a private network namespace")
     ap.add_argument("--summary", type=Path, default=None, help="print the numbers of a recording")
     args = ap.parse_args(argv)
@@ -803,6 +868,14 @@ def main(argv: list[str] | None = None) -> int:
     bad = [s for s in args.segments if s not in SEGMENTS]
     if bad:
         ap.error(f"unknown segments {bad}")
+    if "accel_replay" in args.segments and not args.replay:
+        ap.error("accel_replay needs at least one --replay RUN_DIR:ID")
+    if not args.replay_s > 0:
+        ap.error(f"--replay-s must be > 0, got {args.replay_s!r}")
+    try:
+        args.replays = [Replay(r, args.replay_s) for r in args.replay]
+    except ValueError as exc:
+        ap.error(str(exc))
     if args.netns:
         reexec_in_private_netns()
 
@@ -827,7 +900,11 @@ def main(argv: list[str] | None = None) -> int:
         "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
         "host": platform.node(),
         "cpus": os.cpu_count(),
-        "args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
+        "args": {
+            k: (str(v) if isinstance(v, Path) else v)
+            for k, v in vars(args).items()
+            if k != "replays"  # in each replay segment's meta
+        },
         "setpoint_hz": SETPOINT_HZ,
         "columns": COLUMNS,
         "quantization": {
