@@ -14,8 +14,9 @@ floor, hold in estimate and truth, separations).
 Writes benchmarks/results/shim-px4-sih-ekf-profile.json (--json). Lockstep, but a seed does
 not rerun bit for bit: with lagged dynamics the take-off and the hold before the start depend on
 the wall clock (the tick a vehicle enters OFFBOARD), and t0 follows the fleet's readiness plus
-the hold. Three runs of paper10-px4-wide seed 1 gave e_m medians 0.0419 / 0.0357 / 0.0396, so
-read the figures as a spread over seeds and reruns, as the PX4 boots are.
+the hold. Two runs of paper10-px4-wide seeds 1-4 gave e_m medians 0.0393 / 0.0389, 0.0413 /
+0.0414, 0.0546 / 0.0510 and 0.0479 / 0.0483, so read the figures as a spread over seeds and
+reruns, as the PX4 boots are.
 """
 
 from __future__ import annotations

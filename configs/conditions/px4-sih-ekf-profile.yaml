@@ -26,7 +26,7 @@
 # 0.175 s lag as well, but the rough commands leave 0.15-0.27 m/s^2 of PX4's true acceleration
 # unexplained by that lag and 0.06-0.17 by this dead time, the profile's own tilt wander being
 # 0.09-0.16 (docs/px4-observations.md (p)). The steps and the holds above are unchanged by it
-# (firm hold truth 0.143 / 0.083 / 0.209 m).
+# (firm hold truth 0.143 / 0.083 / 0.209 m, was 0.142 / 0.083 / 0.209).
 #
 # estimate_noise: kind ins (sitl_shim.estimate.InsEstimate): the estimate dead-reckons what the
 # attitude errors above do to the vehicle and learns it only from SIH's GPS (8 Hz, its own white
