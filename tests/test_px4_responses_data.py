@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tools.px4.record_responses import SEGMENTS, analyse_run, load
+from tools.px4.record_responses import DEFAULT_SEGMENTS, analyse_run, load
 
 DATA = Path(__file__).parent / "data" / "px4" / "responses-v1.16.0.npz"
 
@@ -29,7 +29,24 @@ def test_file_is_small_and_describes_itself(rec: tuple[dict, list]) -> None:
     assert len(runs) == len(meta["runs"]) >= 3
     for r in meta["runs"]:
         assert len(r["loadavg_start"]) == 3 and r["params_env"]["COM_OBL_RC_ACT"] == 5
-        assert [s["name"] for s in r["segments"]] == list(SEGMENTS)
+        assert [s["name"] for s in r["segments"]] == list(DEFAULT_SEGMENTS)
+
+
+def test_the_replay_recording_describes_what_it_flew() -> None:
+    """responses-v1.16.0-sih-ekf-replay.npz: only accel_replay segments, each naming the
+    follower and run its commands came from, flown to the end with the commands it logged."""
+    meta, runs = load(DATA.with_name("responses-v1.16.0-sih-ekf-replay.npz"))
+    assert meta["px4_version"].startswith("v1.16.0") and len(runs) == 2
+    for r, d in zip(meta["runs"], runs, strict=True):
+        assert r["params_env"]["EKF2_ACC_NOISE"] == 1.0  # conditions/px4-sih-ekf.yaml
+        assert [s["name"] for s in r["segments"]] == ["accel_replay"] * 6
+        for s in r["segments"]:
+            assert s["replay"]["id"] in range(3, 11) and s["replay"]["source"]
+            assert not s.get("aborted") and s["mode_at_end"] == "OFFBOARD"
+            m = (d["setpoints_t"] >= s["t_start"]) & (d["setpoints_t"] <= s["t_end"])
+            # a command per frame of the formation run (less its missing frames), as it changed
+            assert m.sum() > 0.8 * 50 * (s["t_end"] - s["t_start"])
+            assert np.all(d["setpoints"][m, 0] == 3135)  # acceleration only
 
 
 def test_streams_have_the_rates_and_shapes_documented(rec: tuple[dict, list]) -> None:

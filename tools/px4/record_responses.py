@@ -87,6 +87,8 @@ SEGMENTS = (
     "vel_only",
     "accel_replay",
 )
+#: what a recording flies unless told: every segment but accel_replay, which needs --replay
+DEFAULT_SEGMENTS = tuple(s for s in SEGMENTS if s != "accel_replay")
 SETPOINT_HZ = 50.0
 Vec3 = tuple[float, float, float]
 FORMAT_VERSION = 1
@@ -813,7 +815,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--runs", type=int, default=4, help="runs (fresh PX4 instance each)")
     ap.add_argument(
         "--segments",
-        default=",".join(s for s in SEGMENTS if s != "accel_replay"),
+        default=",".join(DEFAULT_SEGMENTS),
         help=f"comma-separated subset of {','.join(SEGMENTS)} (default: all but accel_replay)",
     )
     ap.add_argument("--alt", type=float, default=10.0, help="working altitude [m] (estimate)")
