@@ -6,10 +6,11 @@
 #       --set duration_s=30 --set "metric_window_s=[15, 30]" --seeds 3 --budget 120 --jobs 2
 # lab 0.0364 -> 0.0301 (median of 3 seeds). On PX4 (fleet run configs/small5-px4-wide.yaml
 # --autopilot px4-sih --hold-before-start 10 --duration 30 --set "metric_window_s=[15, 30]"),
-# 4 boots each, alternated with the file's gains on 2026-12-17: e_m median 0.0276-0.0367 (mean
-# 0.0323) against 0.0322-0.0502 (mean 0.0414), lower in each of the 4 pairs; min separation 2.13
-# m; benchmarks/results/px4-small5-px4-wide-tuned-on-delay-profile.json. Not yet the file's own
-# gains: 4 pairs, and boot-to-boot leader floors of 0.006-0.033.
+# 8 boots each, alternated with the file's gains on 2026-12-17: e_m median 0.0220-0.0367 (mean
+# 0.0314) against 0.0322-0.0502 (mean 0.0410), lower in each of the 8 pairs; 0.004-0.016 above
+# the leader floor against 0.012-0.027; min separation 1.96 m;
+# benchmarks/results/px4-small5-px4-wide-tuned-on-delay-profile.json. Not yet the file's own
+# gains: the file's figures (README, the CI formation) were measured with its gains.
 controller:
   sta:
     xy:
