@@ -129,3 +129,16 @@ def test_a_replay_on_the_profiles_own_plant_matches_the_profile(
     assert row["px4"][0] == pytest.approx(want_e, rel=0.5)
     if dist_e:
         assert row["px4"][0] > 1.5 * row["profile"][0]
+
+
+def test_the_command_line_refuses_what_it_cannot_do(tmp_path: Path) -> None:
+    from tools.px4.follower_residual import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["--fit", str(_run(tmp_path, 0.0))])  # --fit without a recording
+    assert e.value.code == 2
+    with pytest.raises(SystemExit) as e:
+        main([])
+    assert e.value.code == 2
+    rec = Path("tests/data/px4/responses-v1.16.0-sih-ekf.npz")  # has no accel_replay segment
+    assert main(["--recording", str(rec), "--seeds", "1"]) == 1

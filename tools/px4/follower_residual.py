@@ -263,6 +263,10 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if not args.runs and args.recording is None:
         ap.error("give fleet run directories or --recording")
+    if args.fit and args.recording is None:
+        ap.error("--fit needs --recording (a recording with accel_replay segments)")
+    if args.seeds < 1:
+        ap.error(f"--seeds must be >= 1, got {args.seeds}")
     base = Plant.of(args.profile)
     plant = Plant(
         base.tau_s if args.tau is None else args.tau,
@@ -285,7 +289,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"best: lag {best.tau_s:g} s, dead time {best.delay_s:g} s")
         return 0
     if args.recording is not None:
-        for r in replay_residuals(args.recording, args.profile, args.seeds, plant, args.window):
+        rows = replay_residuals(args.recording, args.profile, args.seeds, plant, args.window)
+        if not rows:
+            print(f"{args.recording}: no accel_replay segment flown to its end", file=sys.stderr)
+            return 1
+        for r in rows:
             print(
                 f"run {r['run']} {r['source']}:{r['id']}: commands RMS E {r['cmd_rms'][0]:.2f} "
                 f"N {r['cmd_rms'][1]:.2f}; unexplained RMS PX4 E {r['px4'][0]:.3f} "
