@@ -125,7 +125,8 @@ def fit_drag(meta: dict[str, Any], runs: list[dict[str, NDArray[Any]]]) -> dict[
     return {"thrust_gain": float(coef[0]), "drag_per_s": float(coef[1])}
 
 
-def _lag(u: FloatArray, x0: float, tau: float, dt: float) -> FloatArray:
+def first_order_lag(u: FloatArray, x0: float, tau: float, dt: float) -> FloatArray:
+    """``u`` (1-D, step ``dt``) through x' = (u − x)/τ from ``x0``, discretised exactly."""
     a = 1.0 - math.exp(-dt / tau)
     out = np.empty_like(u)
     x = x0
@@ -151,7 +152,8 @@ def fit_tau_xy(meta: dict[str, Any], runs: list[dict[str, NDArray[Any]]]) -> flo
             cases.append((np.full(len(tg), level), np.interp(tg, ta, g_n), x0))
     taus = np.arange(0.03, 0.40, 0.005)
     cost = [
-        sum(float(np.sum((_lag(u, x0, tau, dt) - y) ** 2)) for u, y, x0 in cases) for tau in taus
+        sum(float(np.sum((first_order_lag(u, x0, tau, dt) - y) ** 2)) for u, y, x0 in cases)
+        for tau in taus
     ]
     return float(taus[int(np.argmin(cost))])
 
@@ -192,7 +194,7 @@ def fit_tau_z(
     def cost(tau: float) -> float:
         c = 0.0
         for u, y, v0, b in cases:
-            thr = _lag(u, 0.0, tau, dt)
+            thr = first_order_lag(u, 0.0, tau, dt)
             v = np.empty_like(u)
             x = v0
             for i, ti in enumerate(thr):
@@ -266,11 +268,6 @@ def fit_estimate_error(meta: dict[str, Any]) -> dict[str, list[float]]:
     }
 
 
-#: the grid of (lag, dead time) a replay recording is fitted on (``fit_plant``)
-REPLAY_TAUS = (0.02, 0.035, 0.05, 0.075, 0.1, 0.125, 0.15, 0.175, 0.2)
-REPLAY_DELAYS = tuple(round(0.02 * k, 2) for k in range(11))
-
-
 def fit(
     path: Path = RECORDING, wander: str = "ekf_hover", replay: Path | None = None
 ) -> dict[str, Any]:
@@ -287,7 +284,7 @@ def fit(
     if replay is not None:
         from tools.px4.follower_residual import fit_plant
 
-        plant, table = fit_plant(replay, REPLAY_TAUS, REPLAY_DELAYS, k)
+        plant, table = fit_plant(replay, drag_per_s=k)
         tau_xy, delay_xy = plant.tau_s, plant.delay_s
         replay_table = {f"{t:g}/{d:g}": round(v, 4) for (t, d), v in table.items()}
     hb = fit_hover_bias(meta, runs, k)

@@ -39,6 +39,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))  # --recording's im
 
 FloatArray = NDArray[np.float64]
 DT_S = 0.02
+#: the grid of (lag, dead time) ``fit_plant`` searches [s]
+GRID_TAUS_S = (0.02, 0.035, 0.05, 0.075, 0.1, 0.125, 0.15, 0.175, 0.2)
+GRID_DELAYS_S = tuple(round(0.02 * k, 2) for k in range(11))
 
 
 def _find(run: Path, name: str) -> Path:
@@ -78,18 +81,17 @@ def unexplained_rms(
     """[E, N] RMS [m/s²] of the true acceleration that commands ``ac`` (E, N at times ``tc``,
     held between them) through ``plant``, given the true velocity ``vel`` (E, N at ``tt``),
     do not explain, over windows of ``window_s``."""
-    tc = tc + plant.delay_s
-    tau_s, drag_per_s = plant.tau_s, plant.drag_per_s
+    from tools.px4.fit_profile import first_order_lag
+    from tools.px4.record_responses import held
+
     n = max(1, round(window_s / DT_S))
-    lag = 1.0 - np.exp(-DT_S / tau_s)
     g = np.arange(tt[0], tt[-1], DT_S)
     vg = np.stack([np.interp(g, tt, vel[:, i]) for i in range(2)], axis=1)
-    cg = ac[np.clip(np.searchsorted(tc, g, side="right") - 1, 0, len(tc) - 1)]
-    h = np.zeros_like(cg)
-    h[0] = cg[0]
-    for k in range(1, len(g)):
-        h[k] = h[k - 1] + lag * (cg[k] - h[k - 1])
-    pred = np.cumsum(h - drag_per_s * vg, axis=0) * DT_S
+    cg = ac[held(tc + plant.delay_s, g)]
+    h = np.stack(
+        [first_order_lag(cg[:, i], float(cg[0, i]), plant.tau_s, DT_S) for i in range(2)], axis=1
+    )
+    pred = np.cumsum(h - plant.drag_per_s * vg, axis=0) * DT_S
     r = ((vg[n:] - vg[:-n]) - (pred[n:] - pred[:-n])) / window_s
     return [float(x) for x in np.sqrt(np.mean(r**2, axis=0))]
 
@@ -167,6 +169,7 @@ def replay_residuals(
     the profile's (median over ``seeds`` vehicles flown with the same commands) and the
     commands' RMS, both against ``plant`` (default: the profile's)."""
     from tools.px4.fit_profile import fly, profile_from_conditions
+    from tools.px4.record_responses import held
 
     params, _ = profile_from_conditions(profile)
     plant = plant or Plant.of(profile)
@@ -181,7 +184,7 @@ def replay_residuals(
         def accel(
             t: float, rel: FloatArray = rel, acc: FloatArray = acc
         ) -> tuple[float, float, float]:
-            k = int(np.clip(np.searchsorted(rel, t, side="right") - 1, 0, len(rel) - 1))
+            k = int(held(rel, t))
             return (float(acc[k, 0]), float(acc[k, 1]), float(acc[k, 2]))
 
         prof = []
@@ -206,8 +209,8 @@ def replay_residuals(
 
 def fit_plant(
     recording: Path,
-    taus: Sequence[float],
-    delays: Sequence[float],
+    taus: Sequence[float] = GRID_TAUS_S,
+    delays: Sequence[float] = GRID_DELAYS_S,
     drag_per_s: float = 0.985,
     window_s: float = 0.5,
 ) -> tuple[Plant, dict[tuple[float, float], float]]:
@@ -279,8 +282,7 @@ def main(argv: list[str] | None = None) -> int:
         file=sys.stderr,
     )
     if args.recording is not None and args.fit:
-        taus = [0.02, 0.035, 0.05, 0.075, 0.1, 0.125, 0.15, 0.175, 0.2]
-        delays = [round(0.02 * k, 2) for k in range(11)]
+        taus, delays = GRID_TAUS_S, GRID_DELAYS_S
         best, table = fit_plant(args.recording, taus, delays, plant.drag_per_s, args.window)
         print("unexplained RMS [m/s²], mean of segments and axes; rows lag [s], columns delay [s]")
         print("lag   " + " ".join(f"{d:6.2f}" for d in delays))

@@ -282,6 +282,12 @@ def fly_run(
     return arrays, meta
 
 
+def held(t_s: np.ndarray, at: Any) -> Any:
+    """Index (or indices) of the sample of increasing ``t_s`` in force at ``at``: a stream held
+    between its samples, the first before it starts and the last after it ends."""
+    return np.clip(np.searchsorted(t_s, at, side="right") - 1, 0, len(t_s) - 1)
+
+
 class Replay:
     """A follower's acceleration commands from a fleet run (its companion record): ENU
     m/s², held between frames, from ``t0_s`` (5 s into the formation) for ``duration_s``."""
@@ -305,8 +311,7 @@ class Replay:
         self.duration_s = min(duration_s, float(self.t_s[-1]))
 
     def at(self, s: float) -> Vec3:
-        k = int(np.clip(np.searchsorted(self.t_s, s, side="right") - 1, 0, len(self.t_s) - 1))
-        a = self.acc[k]
+        a = self.acc[int(held(self.t_s, s))]
         return (float(a[0]), float(a[1]), float(a[2]))
 
 
