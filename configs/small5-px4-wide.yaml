@@ -1,6 +1,6 @@
-# small5-px4 (configs/small5-px4.yaml: the same gains, estimator and PX4 settings) with its
-# geometry spread out for GPS-grade position estimates, the formation the CI flies on real
-# PX4 v1.16 SITL + SIH (tests/test_px4_fleet.py):
+# small5-px4 (configs/small5-px4.yaml: the same PX4 settings) with its geometry spread out for
+# GPS-grade position estimates, the formation the CI flies on real PX4 v1.16 SITL + SIH
+# (tests/test_px4_fleet.py):
 #   fleet run configs/small5-px4-wide.yaml --autopilot px4-sih --px4 ../shared/px4
 # On PX4 SIH every vehicle's EKF (simulated GPS) is 0.4-0.6 m RMS off the truth while it holds a
 # point, so two vehicles' true distance wanders by ~0.45 m (1 sd) along the line between them.
@@ -31,14 +31,25 @@ agents:
   - {id: 5, role: follower, initial: [0.0, 0.6, 2.2],    desired: [0.0, 0.0, 1.75]}
 graph:
   edges: [[1, 3], [2, 3], [1, 4], [2, 4], [1, 5], [2, 5], [3, 5], [4, 5], [3, 4]]
+# The STA gains and the estimator's q were tuned in the lab on the shim's PX4-calibrated profile
+# with PX4's 0.16 s tilt dead time (small5-px4's were xy 0.6 / 1.0 / 0.01, z 0.8 / 1.0 / 0.01,
+# q 0.05):
+#   fleet tune configs/small5-px4-wide.yaml --conditions configs/conditions/px4-sih-ekf-profile.yaml \
+#       --set duration_s=30 --set "metric_window_s=[15, 30]" --seeds 3 --budget 120 --jobs 2
+# lab 0.0364 -> 0.0301; on five real PX4s, 8 boots alternated with 8 at small5-px4's gains, e_m
+# median mean 0.0314 against 0.0410, lower in each pair
+# (benchmarks/results/px4-small5-px4-wide-tuned-on-delay-profile.json); then 12 boots in a row
+# with them, e_m median 0.027-0.042, 0.010-0.017 above the leader floor
+# (benchmarks/results/px4-small5-px4-wide.json). In the lab they stay better with up to 0.15 s
+# more latency in the bearing pipeline, with rougher commands.
 controller:
   kind: sta
   sta:
-    xy: {k0: 0.6, k1: 1.0, k2: 0.01}
-    z:  {k0: 0.8, k1: 1.0, k2: 0.01}
+    xy: {k0: 1.08776, k1: 1.45385, k2: 0.0204892}
+    z:  {k0: 0.507431, k1: 1.36463, k2: 0.00809344}
   pd:
     xy: {k0: 5.12, k1: 8.7}
     z:  {k0: 4.12, k1: 7.7}
   limits: {accel_max_m_s2: 4.0, tilt_max_deg: 25.0}
-estimator: {kind: kalman, q: 0.05}
+estimator: {kind: kalman, q: 0.0800886}
 sensors: {noise_deg: 0.0, latency_s: 0.0, dropout: 0.0, max_range_m: null}

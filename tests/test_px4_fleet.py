@@ -171,16 +171,18 @@ def test_a_short_px4_formation_flies_to_convergence(px4_ci_run: tuple[Path, str,
     assert not [pid for pid in pids if _is_px4(Path(f"/proc/{pid}"))], pids
 
 
-# Twelve boots of this test's configuration that the machine kept up with
-# (benchmarks/results/px4-small5-px4-wide.json, load average 4-20 on the 2-core machine), min ..
-# max: e_m median over [15, 30] s 0.037 .. 0.084,
-# leader floor 0.011 .. 0.036, so 0.015 .. 0.056 above it; e_m median / e_m at the start
-# 0.13 .. 0.41; min separation 1.85 m in the formation and 1.73 m in the air before it; the hold:
-# 0.12 .. 0.16 m RMS by the estimate (fleet), at most 0.37 m RMS in truth (any vehicle), its
-# height in `ready` at most 0.31 m off the scenario's; every boot started all five in the same
-# control period; 79 .. 121 s of wall time per run. A 13th boot, at a load of 20-25 (other jobs),
-# stalled the bearing stream 4.6 s and diverged (e_m 0.29): this test needs a machine that is
-# not overloaded, and its failure message says how long the stream stalled.
+# Twelve boots of this test's configuration in a row with the file's gains since 2026-12-17
+# (benchmarks/results/px4-small5-px4-wide.json, quiet machine, load average 1.3-6.3), min .. max:
+# e_m median over [15, 30] s 0.027 .. 0.042, leader floor 0.014 .. 0.032, so 0.010 .. 0.017 above
+# it; e_m median / e_m at the start 0.14 .. 0.24; min separation 1.79 m in the formation and
+# 1.18 m in the air before it; the hold: 0.15 .. 0.16 m RMS by the estimate (fleet), at most
+# 0.32 m RMS in truth (any vehicle); every boot started all five in the same control period;
+# 74 .. 78 s of wall time per run. With small5-px4's gains before, twelve boots that the machine
+# kept up with (px4-small5-px4-wide-small5-gains.json, load average 4-20): e_m median 0.037 ..
+# 0.084, 0.015 .. 0.056 above the floor, 0.13 .. 0.41 of the start, 79 .. 121 s per run; a 13th
+# boot, at a load of 20-25 (other jobs), stalled the bearing stream 4.6 s and diverged (e_m
+# 0.29): this test needs a machine that is not overloaded, and its failure message says how long
+# the stream stalled. The bounds below leave room for a loaded CI machine.
 E_M_ABOVE_FLOOR = 0.1
 E_M_SHARE = 0.6
 
