@@ -120,8 +120,10 @@ def get_value(sc: Scenario, path: str) -> float | None:
 
 
 def overlay_of(values: Mapping[str, float], sc: Scenario) -> dict[str, Any]:
-    """The scenario overlay that sets ``values`` (dotted path -> number); an estimator
-    parameter carries its section's ``kind`` so the overlay applies to any scenario."""
+    """The scenario overlay that sets ``values`` (dotted path -> number). An estimator
+    parameter carries its whole section as tuned (its ``kind`` and every field set, e.g. by a
+    ``--set estimator={...}`` of the tune), so that the overlay flies the estimator that was
+    tuned over any scenario, not that kind with its defaults."""
     out: dict[str, Any] = {}
     for path, v in values.items():
         parts = path.split(".")
@@ -130,7 +132,8 @@ def overlay_of(values: Mapping[str, float], sc: Scenario) -> dict[str, Any]:
             node = node.setdefault(part, {})
         node[parts[-1]] = float(f"{v:.6g}")
     if "estimator" in out:
-        out["estimator"] = {"kind": sc.estimator.kind, **out["estimator"]}
+        section = sc.estimator.model_dump(exclude_none=True)
+        out["estimator"] = {"kind": section.pop("kind"), **section, **out["estimator"]}
     return out
 
 

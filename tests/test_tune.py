@@ -89,3 +89,18 @@ def test_tune_command_writes_the_overlay(
     assert "overlay written to" in capsys.readouterr().out
     assert fleet_main(["lab", str(SMALL5), "--quiet", "--conditions", str(out), *args[2:6]]) == 0
     assert fleet_main([*args[:-1], "--budget", "1", "--out", str(out)]) == 2  # < 2 candidates
+
+
+def test_the_overlay_carries_the_estimator_that_was_tuned(tmp_path: Path) -> None:
+    """An estimator set for the tune (here input_kalman with a dead time and a lag, over small5's
+    fd) is in the overlay whole: applied to the file alone it flies that estimator with the
+    tuned q, not input_kalman's defaults (input_delay_s 0)."""
+    est = "estimator={kind: input_kalman, tau_s: 0.02, drag_per_s: 0.5, input_delay_s: 0.2}"
+    sc = load_scenario(SMALL5, [*SHORT, est])
+    a = tune(sc, params=["estimator.q"], n_seeds=1, budget_runs=3, seed=3)
+    assert a.overlay["estimator"]["input_delay_s"] == 0.2
+    path = tmp_path / "tuned.yaml"
+    path.write_text(overlay_text(a, "test"))
+    tuned = load_scenario(SMALL5, SHORT, conditions=[path])
+    assert tuned.estimator == sc.estimator.model_copy(update={"q": a.overlay["estimator"]["q"]})
+    assert tuned.estimator.q == pytest.approx(a.best["estimator.q"], rel=1e-5)
