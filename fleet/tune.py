@@ -121,9 +121,9 @@ def get_value(sc: Scenario, path: str) -> float | None:
 
 def overlay_of(values: Mapping[str, float], sc: Scenario) -> dict[str, Any]:
     """The scenario overlay that sets ``values`` (dotted path -> number). An estimator
-    parameter carries its whole section as tuned (its ``kind`` and every field set, e.g. by a
+    parameter carries its whole section as tuned (its ``kind`` and every field, e.g. those of a
     ``--set estimator={...}`` of the tune), so that the overlay flies the estimator that was
-    tuned over any scenario, not that kind with its defaults."""
+    tuned over any scenario, not that kind with its defaults or the scenario's own values."""
     out: dict[str, Any] = {}
     for path, v in values.items():
         parts = path.split(".")
@@ -132,7 +132,8 @@ def overlay_of(values: Mapping[str, float], sc: Scenario) -> dict[str, Any]:
             node = node.setdefault(part, {})
         node[parts[-1]] = float(f"{v:.6g}")
     if "estimator" in out:
-        section = sc.estimator.model_dump(exclude_none=True)
+        # a field left to its default (None) is a null, which deletes the base's value
+        section = sc.estimator.model_dump()
         out["estimator"] = {"kind": section.pop("kind"), **section, **out["estimator"]}
     return out
 

@@ -104,3 +104,9 @@ def test_the_overlay_carries_the_estimator_that_was_tuned(tmp_path: Path) -> Non
     tuned = load_scenario(SMALL5, SHORT, conditions=[path])
     assert tuned.estimator == sc.estimator.model_copy(update={"q": a.overlay["estimator"]["q"]})
     assert tuned.estimator.q == pytest.approx(a.best["estimator.q"], rel=1e-5)
+    # over a file with the same kind and values of its own, those are replaced (distance_m: the
+    # tuned estimator had the default, None: the desired distances)
+    own = tmp_path / "own.yaml"
+    own.write_text(yaml.safe_dump({"estimator": {"kind": "input_kalman", "distance_m": 5.0}}))
+    assert load_scenario(SMALL5, SHORT, conditions=[own]).estimator.distance_m == 5.0
+    assert load_scenario(SMALL5, SHORT, conditions=[own, path]).estimator == tuned.estimator
