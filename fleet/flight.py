@@ -512,7 +512,12 @@ async def fly_once(
             say(f"[{paths.controller}] starting {sc.n} PX4 SITL+SIH instances ...")
             px4s.update(
                 await start_px4_fleet(
-                    sc, flight.px4_dir, paths, stop_event, stagger_s=flight.px4_boot_stagger_s
+                    sc,
+                    flight.px4_dir,
+                    paths,
+                    stop_event,
+                    stagger_s=flight.px4_boot_stagger_s,
+                    wait_ready=sc.mocap is None,
                 )
             )
             core = LaunchCore(
@@ -584,6 +589,9 @@ async def fly_once(
                 paths.logs / "shim.log",
             )
             say(f"[{paths.controller}] shim pid {shim.pid} ({what}), log {shim.log_path}")
+            if px4s and sc.mocap is not None:  # EKF2 aligns once the shim's vision comes
+                await wait_px4_ready(px4s)
+                say(f"[{paths.controller}] {len(px4s)} PX4s ready on motion capture")
             # one client connecting at a time: amqtt 0.12 can drop a session whose connection
             # overlaps another client's subscribe ("dictionary changed size during iteration")
             if options.stagger:
@@ -716,11 +724,13 @@ async def start_px4_fleet(
     paths: RunPaths,
     stop_event: asyncio.Event | None = None,
     stagger_s: float = 0.0,
+    wait_ready: bool = True,
 ) -> dict[int, Any]:
     """One real PX4 SITL+SIH instance per agent, each booted below its initial position (home
     offset from the scenario's origin), with the scenario's ``px4_params``; on free instance
-    numbers and ports. Returns them ready ("Ready for takeoff"); on any failure every one
-    started is stopped before the error propagates."""
+    numbers and ports. Returns them ready ("Ready for takeoff"; ``wait_ready`` False: booted,
+    for PX4s that get ready only once the shim feeds them motion capture); on any failure every
+    one started is stopped before the error propagates."""
     from fleet.px4 import DEFAULT_ORIGIN, FLEET_PARAMS, Px4Sih, home_of
 
     o = sc.origin
@@ -741,17 +751,24 @@ async def start_px4_fleet(
                 await asyncio.sleep(stagger_s)
             p.start()
             started[a.id] = p
-        await asyncio.gather(
-            *(
-                asyncio.to_thread(p.wait_console, "Ready for takeoff", 90.0)
-                for p in started.values()
-            )
-        )
+        await wait_px4_ready(started, None if wait_ready else BOOTED_LINE)
         return started
     except BaseException:
         for p in started.values():
             await asyncio.to_thread(p.stop)
         raise
+
+
+BOOTED_LINE = "Startup script returned successfully"
+
+
+async def wait_px4_ready(px4s: dict[int, Any], line: str | None = None) -> None:
+    """Until every PX4 of ``px4s`` printed ``line`` (default: "Ready for takeoff"; 90 s each,
+    else ``Px4StartError``)."""
+    from fleet.px4 import READY_LINE
+
+    want = READY_LINE if line is None else line
+    await asyncio.gather(*(asyncio.to_thread(p.wait_console, want, 90.0) for p in px4s.values()))
 
 
 def px4_companion_args(p: Any) -> list[str]:

@@ -193,6 +193,14 @@ class FileLock:
             self._fd = None
 
 
+def param_text(value: float | int | str) -> str:
+    """A parameter value as ``param set`` takes it: a whole number without its ``.0`` (PX4
+    parses an INT32 parameter as an integer, and scenario files read numbers as floats)."""
+    if isinstance(value, float) and value.is_integer():
+        return str(int(value))
+    return str(value)
+
+
 class _Claim(FileLock):
     """An exclusive flock on /tmp/px4sih-claim-N.lock, held while we own instance N."""
 
@@ -294,7 +302,7 @@ class Px4Sih:
             lat, lon, alt = self.home
             env |= {"PX4_HOME_LAT": repr(lat), "PX4_HOME_LON": repr(lon), "PX4_HOME_ALT": repr(alt)}
         for name, value in self.params.items():
-            env[f"PX4_PARAM_{name}"] = str(value)
+            env[f"PX4_PARAM_{name}"] = param_text(value)
         env |= self.extra_env
         return env
 

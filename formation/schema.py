@@ -22,6 +22,7 @@ from pydantic import (
     BeforeValidator,
     ConfigDict,
     Field,
+    ValidationInfo,
     field_validator,
 )
 from pydantic_core import PydanticCustomError
@@ -559,6 +560,17 @@ class Origin(Spec):
     alt_m: Num  # [m] above mean sea level (the ground, z = 0)
 
 
+class Mocap(Spec):
+    """Motion-capture positioning for real PX4 vehicles (``fleet run --autopilot px4-sih``):
+    each vehicle's SIH truth, with this white noise per axis, sent to its EKF2 as external
+    vision (``sitl_shim.mocap``). Needs the scenario's ``origin`` at ``alt_m`` 0 (the room's
+    floor) and EKF2 set to use vision (``configs/conditions/px4-sih-mocap.yaml``). The shim's
+    own vehicles ignore it: their estimate is ``estimate_noise``."""
+
+    noise_m: NonNeg = 0.005  # [m] position noise, sd per axis
+    noise_m_s: NonNeg = 0.02  # [m/s] velocity noise, sd per axis
+
+
 # -- safety --------------------------------------------------------------------------------
 
 
@@ -607,6 +619,21 @@ class ScenarioSpec(Spec):
     origin: Origin | None = None
     safety: Safety = Safety()
     px4_params: dict[str, Num] = Field(default_factory=dict)  # set on every shim vehicle at boot
+    mocap: Mocap | None = None  # real PX4 vehicles positioned by motion capture, not GPS
+
+    @field_validator("mocap")
+    @classmethod
+    def _mocap_floor(cls, v: Mocap | None, info: ValidationInfo) -> Mocap | None:
+        origin = info.data.get("origin")
+        if v is not None and (origin is None or origin.alt_m != 0):
+            got = "no origin" if origin is None else f"origin.alt_m {origin.alt_m:g}"
+            raise PydanticCustomError(
+                "mocap_origin",
+                "needs the scenario's origin with alt_m 0 (PX4's EKF2 turns any other origin "
+                "altitude into a height bias), got {got}",
+                {"got": got},
+            )
+        return v
 
     @field_validator("fleet", "name")
     @classmethod

@@ -18,6 +18,9 @@ sample's body rates; the companion rotates them back with PX4's own estimate
 (ATTITUDE_QUATERNION), so PX4's EKF attitude error comes on top of the scenario's
 ``attitude_bias_deg``/``attitude_noise_deg``.
 
+With the scenario's ``mocap`` section the truth also goes back to each PX4 as external
+vision (``sitl_shim.mocap``): its EKF2 then positions the vehicle as motion capture would.
+
 Time is the fleet's UTC clock: frames, the record and ``shim/status`` are stamped with the
 system time (``time.time()``), as the companions' ``--clock utc`` expects. Positions are the
 scenario's ENU frame about its geodetic ``origin`` (flat earth).
@@ -47,6 +50,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from formation.mqtt import BrokerSpec
 from formation.rotations import dcm_from_quat
 from formation.scenario import Scenario
+from sitl_shim.mocap import MocapFeed
 from sitl_shim.px4_modes import custom_mode_name
 from sitl_shim.record import GroundTruth, write_npz_atomic
 from sitl_shim.sensors import BearingSensors, encode_frame
@@ -177,12 +181,28 @@ async def run_external(
         "roles": {str(a.id): a.role for a in world.agents},
         "sensors": world.sensors.model_dump(),
         "origin": o.model_dump(),
+        "mocap": None if world.mocap is None else world.mocap.model_dump(),
     }
     record = GroundTruth(ids, meta)
     b = options.broker
     mqtt = MqttPublisher(b.host, b.port, f"sitl-shim-px4-{world.fleet}", spec=b)
     loop = asyncio.get_running_loop()
     links: dict[int, tuple[asyncio.DatagramTransport, MavlinkCodec]] = {}
+    feed = (
+        None
+        if world.mocap is None
+        else MocapFeed(
+            o.lat_deg,
+            o.lon_deg,
+            o.alt_m,
+            {v: i + 1 for v, i in options.instances.items()},
+            world.mocap.noise_m,
+            world.mocap.noise_m_s,
+            seed=world.seed,
+        )
+    )
+    # the feed speaks as a vision system (sysid 255, MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY)
+    vision = MavlinkCodec(255, mavlink.MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY)
     mqtt.start()
     frames = 0
     try:
@@ -237,6 +257,15 @@ async def run_external(
                     buf = codec.encode(msg)
                     if buf is not None:
                         tr.sendto(buf, (options.host, DISPLAY_LOCAL + options.instances[vid]))
+            if feed is not None:
+                for vid, (tr, _) in links.items():
+                    smp = tracker.sample(vid)
+                    if smp is None:
+                        continue
+                    for m in feed.messages(vid, now, smp.t_s, smp.pos, smp.vel, smp.quat):
+                        buf = vision.encode(m)
+                        if buf is not None:
+                            tr.sendto(buf, (options.host, DISPLAY_LOCAL + options.instances[vid]))
             states = {i: tracker.state(i, t_frame) for i in ids}
             if all(s is not None for s in states.values()):
                 snaps = [s for s in states.values() if s is not None]
@@ -267,7 +296,10 @@ async def run_external(
         for tr, _ in links.values():
             tr.close()
         await mqtt.close()  # queued frames get a moment to leave
-    return {"frames": frames, "truth": dict(tracker.stats), "mqtt": dict(mqtt.stats)}
+    out = {"frames": frames, "truth": dict(tracker.stats), "mqtt": dict(mqtt.stats)}
+    if feed is not None:
+        out["mocap"] = dict(feed.stats)
+    return out
 
 
 def _status(t_s: float, states: Mapping[int, TruthState | None]) -> bytes:

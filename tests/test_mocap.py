@@ -1,0 +1,104 @@
+"""The motion-capture feed for real PX4 (sitl_shim.mocap): the origin before the first vision
+sample, the frame (scenario ENU → NED), the noise, and the scenario's rule on the origin."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as mavlink
+
+from formation.scenario import ScenarioError, load_scenario
+from sitl_shim.mocap import ORIGIN_REPEATS, VISION_AFTER_S, MocapFeed
+
+QUAT = (0.9, 0.1, -0.2, 0.3)
+
+
+def feed(noise_m: float = 0.0, noise_m_s: float = 0.0) -> MocapFeed:
+    return MocapFeed(47.397742, 8.545594, 0.0, {3: 43}, noise_m, noise_m_s, seed=7)
+
+
+def test_the_origin_comes_first_then_one_odometry_per_new_sample() -> None:
+    f = feed()
+    got: list[tuple[float, str]] = []
+    for k in range(200):  # 50 Hz for 4 s, a new sample every step
+        t = 100.0 + 0.02 * k
+        for m in f.messages(3, t, t, (1.0, 2.0, 3.0), (0.1, 0.2, 0.3), QUAT):
+            got.append((t, m.get_type()))
+    origins = [t for t, k in got if k == "SET_GPS_GLOBAL_ORIGIN"]
+    vision = [t for t, k in got if k == "ODOMETRY"]
+    assert len(origins) == ORIGIN_REPEATS
+    assert max(origins) < min(vision)  # EKF2 shifts its frame for an origin after the vision
+    assert min(vision) == pytest.approx(100.0 + VISION_AFTER_S, abs=0.021)
+    assert len(vision) == len({t for t in vision})  # one per sample
+    # the same sample again is not sent again
+    assert [m.get_type() for m in f.messages(3, 105.0, 103.98, (1, 2, 3), (0, 0, 0), QUAT)] == []
+
+
+def test_the_vision_sample_is_the_truth_in_ned_as_vision_for_ekf2() -> None:
+    f = feed()
+    f.messages(3, 0.0, 0.0, (0, 0, 0), (0, 0, 0), QUAT)
+    (m,) = [
+        m
+        for m in f.messages(3, 5.0, 5.0, (1.0, 2.0, 3.0), (0.1, 0.2, 0.3), QUAT)
+        if m.get_type() == "ODOMETRY"
+    ]
+    assert (m.x, m.y, m.z) == pytest.approx((2.0, 1.0, -3.0))  # north, east, down
+    assert (m.vx, m.vy, m.vz) == pytest.approx((0.2, 0.1, -0.3))
+    assert list(m.q) == pytest.approx(list(QUAT))
+    # PX4 gives MOCAP-typed odometry to a topic EKF2 does not read
+    assert m.estimator_type == mavlink.MAV_ESTIMATOR_TYPE_VISION
+    assert m.frame_id == m.child_frame_id == mavlink.MAV_FRAME_LOCAL_NED
+    assert math.isnan(m.pose_covariance[0])  # EKF2 takes its EKF2_EV*_NOISE parameters
+    buf = m.pack(mavlink.MAVLink(None, 255, 197))  # packs as real MAVLink bytes
+    assert mavlink.MAVLink(None).decode(bytearray(buf)).get_type() == "ODOMETRY"
+    (o,) = [
+        m
+        for m in feed().messages(3, 0.0, 0.0, (0, 0, 0), (0, 0, 0), QUAT)
+        if m.get_type() == "SET_GPS_GLOBAL_ORIGIN"
+    ]
+    assert (o.target_system, o.latitude, o.longitude, o.altitude) == (43, 473977420, 85455940, 0)
+
+
+def test_the_noise_has_the_sd_it_is_given_and_is_seeded() -> None:
+    def run() -> np.ndarray:
+        f = feed(0.005, 0.02)
+        rows = []
+        for k in range(3000):
+            t = 0.02 * k
+            for m in f.messages(3, t, t, (1.0, 2.0, 3.0), (0.0, 0.0, 0.0), QUAT):
+                if m.get_type() == "ODOMETRY":
+                    rows.append((m.x - 2.0, m.y - 1.0, m.z + 3.0, m.vx, m.vy, m.vz))
+        return np.array(rows)
+
+    a = run()
+    sd = a.std(axis=0)
+    assert sd[:3] == pytest.approx([0.005] * 3, rel=0.1)
+    assert sd[3:] == pytest.approx([0.02] * 3, rel=0.1)
+    assert np.abs(a.mean(axis=0)[:3]).max() < 0.001
+    assert np.array_equal(a, run())
+
+
+def test_the_scenario_needs_an_origin_on_the_floor_for_mocap() -> None:
+    sc = load_scenario(
+        "configs/small5-px4-wide.yaml", conditions=["configs/conditions/px4-sih-mocap.yaml"]
+    )
+    assert sc.mocap is not None and sc.origin is not None and sc.origin.alt_m == 0
+    assert sc.px4_params["EKF2_GPS_CTRL"] == 0 and sc.px4_params["EKF2_EV_CTRL"] == 15
+    with pytest.raises(ScenarioError, match=r"mocap: needs the scenario's origin.*488"):
+        load_scenario(
+            "configs/small5-px4-wide.yaml",
+            [
+                "mocap={noise_m: 0.005}",
+                "origin={lat_deg: 47.397742, lon_deg: 8.545594, alt_m: 488}",
+            ],
+        )
+    with pytest.raises(ScenarioError, match=r"mocap: .*got no origin"):
+        load_scenario("configs/small5-px4-wide.yaml", ["mocap={noise_m: 0.005}"])
+    with pytest.raises(ScenarioError, match=r"mocap.noise_m"):
+        load_scenario(
+            "configs/small5-px4-wide.yaml",
+            ["mocap={noise_m: -1}"],
+            conditions=["configs/conditions/px4-sih-mocap.yaml"],
+        )
