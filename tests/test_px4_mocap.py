@@ -27,6 +27,7 @@ pytestmark = pytest.mark.integration
 
 SCENARIO = ROOT / "configs" / "small5-px4-wide.yaml"
 MOCAP = ROOT / "configs" / "conditions" / "px4-sih-mocap.yaml"
+MOCAP_GAINS = ROOT / "configs" / "control" / "small5-px4-wide-mocap.yaml"
 
 
 @NEEDS_PX4
@@ -103,6 +104,7 @@ def test_px4_aligns_on_the_mocap_feed_and_its_estimate_is_the_room_frame() -> No
 def mocap_run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Path, str, int]]:
     out = tmp_path_factory.mktemp("px4mocap") / "run"
     cmd = [*netns_prefix(), str(BIN / "fleet"), "run", str(SCENARIO), "--conditions", str(MOCAP)]
+    cmd += ["--conditions", str(MOCAP_GAINS)]
     cmd += ["--autopilot", "px4-sih", "--px4", str(PX4_DIR), "--controller", "sta"]
     cmd += ["--hold-before-start", "10", "--px4-boot-stagger", "2", "--no-lab", "--out", str(out)]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=600, stdin=subprocess.DEVNULL)
@@ -113,11 +115,12 @@ def mocap_run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Path, 
 def test_a_px4_formation_on_motion_capture_converges_below_the_gps_floor(
     mocap_run: tuple[Path, str, int],
 ) -> None:
-    """small5-px4-wide on five PX4s positioned by the mocap feed: the whole flight (takeoff,
-    form-up, 10 s hold, 30 s of formation) through the fleet launcher, which waits for the PX4s
-    to align until the shim feeds them. The leaders fly their line on it, so the leader floor
-    falls below the 0.014 .. 0.032 of every GPS boot, the holds tighten, and the formation
-    converges to a few hundredths above that floor; every PX4 is stopped."""
+    """small5-px4-wide on five PX4s positioned by the mocap feed, with the gains and PX4
+    position gains of ``configs/control/small5-px4-wide-mocap.yaml``: the whole flight
+    (takeoff, form-up, 10 s hold, 30 s of formation) through the fleet launcher, which waits
+    for the PX4s to align until the shim feeds them. The leaders fly their line on it, so the
+    leader floor falls below the 0.014 .. 0.032 of every GPS boot, the holds tighten, and the
+    formation converges to within a hundredth of that floor; every PX4 is stopped."""
     out, full_log, rc = mocap_run
     log = full_log[-4000:]
     summary = json.loads((out / "summary.json").read_text())
@@ -139,13 +142,12 @@ def test_a_px4_formation_on_motion_capture_converges_below_the_gps_floor(
     assert not [pid for pid in pids if _is_px4(Path(f"/proc/{pid}"))], pids
 
 
-# Four boots of this test's configuration in a row (2026-12-17, load average 0.3-6.1;
-# benchmarks/results/px4-small5-px4-wide-mocap.json), min .. max: e_m median over [15, 30] s
-# 0.0167 .. 0.0199, leader floor 0.0060 .. 0.0091 (every GPS boot: 0.014 .. 0.032), so
-# 0.009 .. 0.011 above it; the hold
-# 0.063 .. 0.066 m RMS by the estimate, at most 0.099 m in truth (GPS: 0.15 .. 0.16 and 0.32 m);
-# min separation 2.00 m in the formation, 1.43 m before it; 81 .. 83 s of wall time per run. The
-# bounds leave room for a loaded CI machine, and still sit below every GPS boot's floor.
+# Six boots of this test's configuration in a row (2026-12-17, load average 0.3-6.1;
+# benchmarks/results/px4-small5-px4-wide-mocap-tuned.json), min .. max: e_m median over
+# [15, 30] s 0.0127 .. 0.0211, leader floor 0.0050 .. 0.0105 (every GPS boot: 0.014 .. 0.032), so
+# 0.006 .. 0.011 above it; the hold 0.047 .. 0.054 m RMS by the estimate, at most 0.085 m in
+# truth (GPS: 0.15 .. 0.16 and 0.32 m); min separation 2.09 m in the formation, 1.40 m before it;
+# 81 .. 85 s of wall time per run. The bounds leave room for a loaded CI machine.
 MOCAP_FLOOR_MAX = 0.013
 MOCAP_HOLD_MAX_M = 0.15
-MOCAP_ABOVE_FLOOR = 0.04
+MOCAP_ABOVE_FLOOR = 0.03
