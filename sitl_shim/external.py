@@ -222,7 +222,7 @@ async def run_external(
         )
         period = 1.0 / world.rates.sensing_hz
         k = math.ceil(time.time() / period)
-        next_status = next_write = next_rate_ask = time.time()
+        next_status = next_write = next_rate_ask = next_rate_check = time.time()
         end = None if options.duration_s is None else time.time() + options.duration_s
         status_period = 1.0 / options.status_hz
         while not stop.is_set():
@@ -266,6 +266,16 @@ async def run_external(
                         buf = vision.encode(m)
                         if buf is not None:
                             tr.sendto(buf, (options.host, DISPLAY_LOCAL + options.instances[vid]))
+            if feed is not None and now >= next_rate_check:
+                next_rate_check = now + 5.0
+                slow = feed.slow(now)
+                if slow:
+                    log.warning(
+                        "motion capture reaches PX4 at %s Hz (vehicle: vision samples per "
+                        "second, over 5 s); EKF2 wants ~50 Hz and may refuse to arm "
+                        "('horizontal position unstable'): the machine may be overloaded",
+                        ", ".join(f"{v}: {hz:.0f}" for v, hz in sorted(slow.items())),
+                    )
             states = {i: tracker.state(i, t_frame) for i in ids}
             if all(s is not None for s in states.values()):
                 snaps = [s for s in states.values() if s is not None]

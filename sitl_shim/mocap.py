@@ -35,6 +35,9 @@ from pymavlink.dialects.v20 import common as mavlink
 
 FloatArray = NDArray[np.float64]
 
+#: below this rate of vision samples a vehicle is reported (EKF2 refused to arm on ten PX4s at
+#: 8 Hz with EKF2_EVP_NOISE 0.01 m: "horizontal position unstable"; five at 45 Hz flew)
+MIN_VISION_HZ = 20.0
 ORIGIN_REPEATS = 3
 ORIGIN_SPACING_S = 0.5
 #: how long after the first origin message the vision samples start [s]
@@ -66,7 +69,29 @@ class MocapFeed:
         self._first: dict[int, float] = {}
         self._origins_sent: dict[int, int] = {}
         self._last_t: dict[int, float] = {}
-        self.stats = {"vision": 0, "origin": 0}
+        self._sent: dict[int, int] = {v: 0 for v in sysids}
+        self._window: tuple[float, dict[int, int]] | None = None
+        self.stats = {"vision": 0, "origin": 0, "slow_reports": 0}
+
+    def slow(self, now_s: float, min_hz: float = MIN_VISION_HZ) -> dict[int, float]:
+        """{vehicle: vision samples per second} of the vehicles whose vision, since the previous
+        call, came slower than ``min_hz`` (only once it had started; the first call starts the
+        window and reports nothing)."""
+        prev, self._window = self._window, (now_s, dict(self._sent))
+        if prev is None or now_s <= prev[0]:
+            return {}
+        t0, counts = prev
+        out: dict[int, float] = {}
+        for v, n in self._sent.items():
+            started = self._first.get(v)
+            if started is None or t0 < started + VISION_AFTER_S:
+                continue
+            hz = (n - counts.get(v, 0)) / (now_s - t0)
+            if hz < min_hz:
+                out[v] = hz
+        if out:
+            self.stats["slow_reports"] += 1
+        return out
 
     def messages(
         self,
@@ -125,4 +150,5 @@ class MocapFeed:
             )
         )
         self.stats["vision"] += 1
+        self._sent[vid] = self._sent.get(vid, 0) + 1
         return out

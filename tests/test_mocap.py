@@ -102,3 +102,22 @@ def test_the_scenario_needs_an_origin_on_the_floor_for_mocap() -> None:
             ["mocap={noise_m: -1}"],
             conditions=["configs/conditions/px4-sih-mocap.yaml"],
         )
+
+
+def test_a_slow_feed_is_reported_per_vehicle() -> None:
+    """Ten PX4s on a 2-core host got their vision at 8 Hz and EKF2 refused to arm; the shim
+    says so (per vehicle, over a window), and not while the feed is only starting."""
+    f = MocapFeed(47.4, 8.5, 0.0, {1: 41, 2: 42}, 0.0, 0.0)
+    reports = {}
+    for k in range(751):  # 15 s at 50 Hz: vehicle 1 gets every sample, vehicle 2 every 5th
+        t = k * 0.02
+        f.messages(1, t, t, (0, 0, 0), (0, 0, 0), QUAT)
+        if k % 5 == 0:
+            f.messages(2, t, t, (0, 0, 0), (0, 0, 0), QUAT)
+        if k % 250 == 0:
+            reports[round(t)] = f.slow(t)
+    # 0 s: the window starts; 5 s: it began before the vision (1.5 s in); 10 s and 15 s: 2 is slow
+    assert reports[0] == {} and reports[5] == {}
+    assert list(reports[10]) == [2] and reports[10][2] == pytest.approx(10.0, rel=0.05)
+    assert list(reports[15]) == [2]
+    assert f.stats["slow_reports"] == 2
