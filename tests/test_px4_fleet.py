@@ -93,11 +93,18 @@ def px4_fleet_run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Pa
 @pytest.fixture(scope="module")
 def px4_ci_run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Path, str, int]]:
     out = tmp_path_factory.mktemp("px4ci") / "run"
-    cmd = [*netns_prefix(), str(BIN / "fleet"), "run", str(ROOT / "configs" / CI_SCENARIO)]
+    yield fly_px4_fleet(out, ROOT / "configs" / CI_SCENARIO)
+
+
+def fly_px4_fleet(out: Path, scenario: Path, *extra: str) -> tuple[Path, str, int]:
+    """``fleet run SCENARIO --autopilot px4-sih`` as CI flies it (STA, PX4s booted 2 s apart,
+    10 s held, in a private network namespace where the machine allows one) with ``extra``
+    arguments → (out, its stderr, its exit code)."""
+    cmd = [*netns_prefix(), str(BIN / "fleet"), "run", str(scenario), *extra]
     cmd += ["--autopilot", "px4-sih", "--px4", str(PX4_DIR), "--controller", "sta"]
     cmd += ["--hold-before-start", "10", "--px4-boot-stagger", "2", "--no-lab", "--out", str(out)]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=600, stdin=subprocess.DEVNULL)
-    yield out, r.stderr, r.returncode
+    return out, r.stderr, r.returncode
 
 
 CI_SCENARIO = "small5-px4-wide.yaml"
@@ -166,9 +173,7 @@ def test_a_short_px4_formation_flies_to_convergence(px4_ci_run: tuple[Path, str,
     assert med <= E_M_SHARE * em0, why
     assert not s["diverged"], why
     # every PX4 this run started is stopped (others' PX4s may run on a shared machine)
-    pids = _px4_pids(full_log)
-    assert len(pids) == 5, full_log[:3000]
-    assert not [pid for pid in pids if _is_px4(Path(f"/proc/{pid}"))], pids
+    assert_px4s_stopped(full_log, 5)
 
 
 # Twelve boots of this test's configuration in a row with the file's gains since 2026-12-17
@@ -272,9 +277,7 @@ def test_a_px4_fleet_takes_off_forms_up_holds_and_starts_together(
         held = "mode confirmed by the heartbeat (mode AUTO.LOITER" in text
         assert held or "AUTO.LOITER confirmed" in text, text[-2000:]
     # every PX4 stopped by its PID (others' PX4s may run on a shared machine)
-    pids = _px4_pids(log)
-    assert len(pids) == 5, log[:3000]
-    assert not [pid for pid in pids if _is_px4(Path(f"/proc/{pid}"))], pids
+    assert_px4s_stopped(log, 5)
 
 
 @NEEDS_PX4
@@ -328,6 +331,14 @@ def _px4_pids(fleet_log: str) -> list[int]:
     """The PX4 processes a `fleet run --autopilot px4-sih` started, from the line it prints
     ("... (PX4 1:40 (pid 25204), 2:41 (pid 25528), ...)")."""
     return [int(m) for m in re.findall(r"(?:\(PX4 |, )\d+:\d+ \(pid (\d+)\)", fleet_log)]
+
+
+def assert_px4s_stopped(fleet_log: str, n: int) -> None:
+    """The ``n`` PX4s a fleet run started (by the PIDs it printed) are all gone; others' PX4s
+    may run on a shared machine."""
+    pids = _px4_pids(fleet_log)
+    assert len(pids) == n, fleet_log[:3000]
+    assert not [pid for pid in pids if _is_px4(Path(f"/proc/{pid}"))], pids
 
 
 def _is_px4(p: Path) -> bool:

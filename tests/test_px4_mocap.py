@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import json
 import math
-import subprocess
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -16,12 +15,12 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mav2
 
-from fleet.px4 import FLEET_PARAMS, Px4Sih, home_of, netns_prefix, poll_links
+from fleet.px4 import FLEET_PARAMS, Px4Sih, home_of, poll_links
 from formation.scenario import load_scenario
 from sitl_shim.external import TruthTracker
 from sitl_shim.mocap import MocapFeed
 from tests.helpers import ROOT
-from tests.test_px4_fleet import BIN, NEEDS_PX4, PX4_DIR, _is_px4, _px4_pids, _stalled_s
+from tests.test_px4_fleet import NEEDS_PX4, PX4_DIR, _stalled_s, assert_px4s_stopped, fly_px4_fleet
 
 pytestmark = pytest.mark.integration
 
@@ -103,12 +102,7 @@ def test_px4_aligns_on_the_mocap_feed_and_its_estimate_is_the_room_frame() -> No
 @pytest.fixture(scope="module")
 def mocap_run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Path, str, int]]:
     out = tmp_path_factory.mktemp("px4mocap") / "run"
-    cmd = [*netns_prefix(), str(BIN / "fleet"), "run", str(SCENARIO), "--conditions", str(MOCAP)]
-    cmd += ["--conditions", str(MOCAP_GAINS)]
-    cmd += ["--autopilot", "px4-sih", "--px4", str(PX4_DIR), "--controller", "sta"]
-    cmd += ["--hold-before-start", "10", "--px4-boot-stagger", "2", "--no-lab", "--out", str(out)]
-    r = subprocess.run(cmd, capture_output=True, text=True, timeout=600, stdin=subprocess.DEVNULL)
-    yield out, r.stderr, r.returncode
+    yield fly_px4_fleet(out, SCENARIO, "--conditions", str(MOCAP), "--conditions", str(MOCAP_GAINS))
 
 
 @NEEDS_PX4
@@ -137,9 +131,7 @@ def test_a_px4_formation_on_motion_capture_converges_below_the_gps_floor(
         assert h["truth_rms_m"] <= MOCAP_HOLD_MAX_M, (vid, h)
     assert s["table_ii"]["median"] <= floor["median"] + MOCAP_ABOVE_FLOOR, why
     assert not s["diverged"], why
-    pids = _px4_pids(full_log)
-    assert len(pids) == 5, full_log[:3000]
-    assert not [pid for pid in pids if _is_px4(Path(f"/proc/{pid}"))], pids
+    assert_px4s_stopped(full_log, 5)
 
 
 # Six boots of this test's configuration in a row (2026-12-17, load average 0.3-6.1;
