@@ -922,7 +922,7 @@ class OffboardSession:
             if b.stale_since_s is None:
                 b.stale_since_s = now_s
                 if self.phase in (P.FORMATION, P.STALE_HOLD):
-                    out.append(Log(logging.WARNING, "bearings stale: commanding zero acceleration"))
+                    out.append(Log(logging.WARNING, "bearings stale: holding position"))
         else:
             if b.stale_since_s is not None and self.phase in (P.FORMATION, P.STALE_HOLD):
                 out.append(Log(logging.INFO, "bearings fresh again"))
