@@ -79,6 +79,11 @@ PX4_PARAMS: tuple[ParamSpec, ...] = (
         "6 Terminate, 7 Disarm",
     ),
     _i("MAV_SYS_ID", 1, 1, 250, "", "MAVLink system id"),
+    # PX4's attitude loop: accepted so that configs/control/small5-px4-wide-mocap.yaml flies the
+    # lab and the shim as it flies PX4; the shim's dynamics do not read them (px4_sih's
+    # delay_xy_s stands for the response they set: docs/px4-observations.md (r))
+    _f("MC_PITCH_P", 6.5, 0.0, 12.0, "1/s", "pitch attitude P gain (shim: unused)"),
+    _f("MC_ROLL_P", 6.5, 0.0, 12.0, "1/s", "roll attitude P gain (shim: unused)"),
     _f("MIS_TAKEOFF_ALT", 2.5, 0.0, 80.0, "m", "takeoff altitude above home"),
     _f("MPC_ACC_DOWN_MAX", 3.0, 2.0, 15.0, "m/s^2", "max downward acceleration"),
     _f("MPC_ACC_HOR", 3.0, 2.0, 15.0, "m/s^2", "horizontal acceleration in auto modes"),
@@ -91,8 +96,8 @@ PX4_PARAMS: tuple[ParamSpec, ...] = (
     _f("MPC_XY_VEL_I_ACC", 0.4, 0.0, 60.0, "1/s^2", "horizontal velocity I gain"),
     _f("MPC_XY_VEL_MAX", 12.0, 0.0, 20.0, "m/s", "max horizontal velocity"),
     _f("MPC_XY_VEL_P_ACC", 1.8, 1.2, 5.0, "1/s", "horizontal velocity P gain"),
-    _f("MPC_YAWRAUTO_MAX", 45.0, 0.0, 360.0, "deg/s", "max yaw rate in auto modes"),
-    _f("MPC_Z_P", 1.0, 0.0, 1.5, "1/s", "vertical position P gain"),
+    _f("MPC_YAWRAUTO_MAX", 45.0, 5.0, 360.0, "deg/s", "max yaw rate in auto modes"),
+    _f("MPC_Z_P", 1.0, 0.1, 1.5, "1/s", "vertical position P gain"),
     _f("MPC_Z_VEL_I_ACC", 2.0, 0.2, 3.0, "1/s^2", "vertical velocity I gain"),
     _f("MPC_Z_VEL_MAX_DN", 1.5, 0.5, 4.0, "m/s", "max descent velocity"),
     _f("MPC_Z_VEL_MAX_UP", 3.0, 0.5, 8.0, "m/s", "max ascent velocity"),
