@@ -4,13 +4,17 @@ sample, the frame (scenario ENU → NED), the noise, and the scenario's rule on 
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
+from fleet.lab import simulate
 from formation.scenario import ScenarioError, load_scenario
 from sitl_shim.mocap import ORIGIN_REPEATS, VISION_AFTER_S, MocapFeed
+
+ROOT = Path(__file__).resolve().parents[1]
 
 QUAT = (0.9, 0.1, -0.2, 0.3)
 
@@ -121,3 +125,20 @@ def test_a_slow_feed_is_reported_per_vehicle() -> None:
     assert list(reports[10]) == [2] and reports[10][2] == pytest.approx(10.0, rel=0.05)
     assert list(reports[15]) == [2]
     assert f.stats["slow_reports"] == 2
+
+
+def test_the_mocap_overlay_flies_the_lab_on_its_profile() -> None:
+    """The tune command in configs/control/small5-px4-wide-mocap.yaml's header works: the lab
+    accepts the overlay's PX4 parameters (the attitude gains included, which the shim stores
+    and its dynamics do not read) and the formation converges on the profile."""
+    sc = load_scenario(
+        ROOT / "configs" / "small5-px4-wide.yaml",
+        ["duration_s=8", "metric_window_s=[6, 8]", "dynamics.delay_xy_s=0.10"],
+        conditions=[
+            ROOT / "configs" / "conditions" / "px4-sih-mocap-profile.yaml",
+            ROOT / "configs" / "control" / "small5-px4-wide-mocap.yaml",
+        ],
+    )
+    assert sc.px4_params["MC_ROLL_P"] == sc.px4_params["MC_PITCH_P"] == 12.0
+    r = simulate(sc, "sta")
+    assert float(np.median(r.e_m[-20:])) < 0.5 * float(r.e_m[0]), r.e_m[[0, -1]]

@@ -6,25 +6,32 @@
 #   MPC_XY_VEL_P_ACC 3 -> 5, MPC_XY_VEL_I_ACC 1 -> 2, MPC_Z_VEL_P_ACC 4 -> 6): with a vision
 #   estimate the loop can be stiffer. The leaders fly their line on them: 3 boots at the file's
 #   formation gains, leader floor 0.005-0.006 and the hold 0.049-0.051 m RMS by the estimate,
-#   against 0.006-0.009 and 0.063-0.066 m with the file's position gains (4 boots).
-# - The formation gains found by
+#   against 0.006-0.009 and 0.063-0.066 m with the file's position gains (4 boots). Firmer still
+#   (MPC_XY_P 2.5 / MPC_XY_VEL_P_ACC 6, or 3 / 7 with MPC_XY_VEL_I_ACC 3 and MPC_Z_P 1.5) was
+#   worse: a floor of 0.011, or no form-up that settled (docs/px4-observations.md (r)).
+# - PX4's attitude loop at its maximum gain (MC_ROLL_P, MC_PITCH_P 6.5 -> 12): the followers'
+#   commands are answered ~0.06 s sooner (their unexplained acceleration is least against a dead
+#   time of 0.12-0.14 s instead of 0.18-0.20 s in every boot, our pipeline included).
+# - The formation gains found for that shorter dead time by
 #   fleet tune configs/small5-px4-wide.yaml --conditions configs/conditions/px4-sih-mocap-profile.yaml
-#     --set px4_params.MPC_XY_P=2.0 --set px4_params.MPC_XY_VEL_P_ACC=5.0
-#     --set px4_params.MPC_XY_VEL_I_ACC=2.0 --set px4_params.MPC_Z_VEL_P_ACC=6.0
-#     --seeds 3 --budget 120 --jobs 2
-#   (lab J 0.0220 -> 0.0173, e_m median of seeds 0.0143 -> 0.0114; 40 candidates, seeds 3-5).
-# On five real PX4s: benchmarks/results/px4-small5-px4-wide-mocap-tuned.json (README "Flying
-# real PX4").
+#     --conditions configs/control/small5-px4-wide-mocap.yaml --set dynamics.delay_xy_s=0.10
+#     --seeds 3 --budget 120 --jobs 1
+#   (from the gains tuned for 0.16 s on the same profile; lab e_m median of seeds 0.0083 -> 0.0077).
+# On five real PX4s, 6 boots: e_m median 0.0120-0.0132 (0.0127-0.0211 before the attitude gain
+# and these gains), 0.004-0.008 above a leader floor of 0.005-0.009
+# (benchmarks/results/px4-small5-px4-wide-mocap-att12-tuned.json; README "Flying real PX4").
 px4_params:
   MPC_XY_P: 2.0
   MPC_XY_VEL_P_ACC: 5.0
   MPC_XY_VEL_I_ACC: 2.0
   MPC_Z_VEL_P_ACC: 6.0
+  MC_ROLL_P: 12.0
+  MC_PITCH_P: 12.0
 controller:
   sta:
-    xy: {k0: 1.75472, k1: 1.15202, k2: 0.031516}
-    z: {k0: 0.699932, k1: 2.62935, k2: 0.0057151}
+    xy: {k0: 1.85279, k1: 1.56261, k2: 0.049924}
+    z: {k0: 1.05038, k1: 1.10544, k2: 0.0113939}
 estimator:
   kind: kalman
-  q: 0.24486
+  q: 0.565119
   sigma: 0.0035
