@@ -16,7 +16,12 @@ stored as the int32 of its bytes: a silent corruption) — and echoed in PARAM_V
 the onboard link. A non-finite value is refused (the echo carries the unchanged value). The
 shim's own dynamics and commander read every value clamped to its documented range (``get``),
 so an absurd value cannot break the simulation; ``raw`` is what was stored. Scenario files'
-``px4_params`` are stricter: ``validate`` refuses out-of-range values at load time.
+``px4_params`` are stricter: ``validate`` refuses out-of-range values at load time — of the
+parameters the shim reads. The table also holds parameters only real PX4 reads (its EKF2's, its
+attitude loop's: ``read`` False), so that one scenario file flies the shim, the lab and PX4;
+for those, as PX4 does, a value outside the documented range is kept (e.g. EKF2_EVA_NOISE 0.02
+below its documented 0.05, which EKF2 v1.16 uses as given: docs/px4-observations.md (q)).
+``tests/test_px4_param_table.py`` holds every entry to the PX4 build's own parameter metadata.
 """
 
 from __future__ import annotations
@@ -24,7 +29,7 @@ from __future__ import annotations
 import math
 import struct
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink2
@@ -46,6 +51,7 @@ class ParamSpec:
     max_value: float
     unit: str
     description: str
+    read: bool = True  # the shim's simulation reads it (False: stored for real PX4 only)
 
     @property
     def is_int(self) -> bool:
@@ -56,16 +62,34 @@ def _f(name: str, default: float, lo: float, hi: float, unit: str, desc: str) ->
     return ParamSpec(name, MAV_PARAM_TYPE_REAL32, default, lo, hi, unit, desc)
 
 
+def _px4_only(spec: ParamSpec) -> ParamSpec:
+    """``spec`` as a parameter only real PX4 reads (the shim stores and echoes it)."""
+    return replace(spec, read=False, description=spec.description + " (shim: unused)")
+
+
 def _i(name: str, default: int, lo: int, hi: int, unit: str, desc: str) -> ParamSpec:
     return ParamSpec(name, MAV_PARAM_TYPE_INT32, float(default), float(lo), float(hi), unit, desc)
 
 
 # PX4 v1.16 defaults and ranges (parameter reference, docs.px4.io).
 PX4_PARAMS: tuple[ParamSpec, ...] = (
-    # the EKF's IMU noise: accepted so that one scenario file flies the shim and real PX4
-    # (configs/conditions/px4-sih-ekf.yaml); the shim has no EKF and does not read them
-    _f("EKF2_ACC_NOISE", 0.35, 0.01, 1.0, "m/s^2", "EKF accelerometer noise (shim: unused)"),
-    _f("EKF2_GYR_NOISE", 0.015, 0.0001, 0.1, "rad/s", "EKF rate gyro noise (shim: unused)"),
+    # EKF2's settings: accepted so that one scenario file flies the shim and real PX4
+    # (configs/conditions/px4-sih-ekf.yaml, px4-sih-mocap.yaml); the shim has no EKF and does
+    # not read them
+    _px4_only(_f("EKF2_ACC_NOISE", 0.35, 0.01, 1.0, "m/s^2", "EKF accelerometer noise")),
+    _px4_only(_f("EKF2_GYR_NOISE", 0.015, 0.0001, 0.1, "rad/s", "EKF rate gyro noise")),
+    _px4_only(_i("EKF2_BARO_CTRL", 1, 0, 1, "", "barometric height aiding")),
+    _px4_only(_i("EKF2_EV_CTRL", 0, 0, 15, "", "external vision aiding (bitmask)")),
+    _px4_only(_f("EKF2_EV_DELAY", 0.0, 0.0, 300.0, "ms", "vision delay relative to the IMU")),
+    _px4_only(_i("EKF2_EV_NOISE_MD", 0, 0, 1, "", "vision noise: message (0) or parameters (1)")),
+    _px4_only(_f("EKF2_EVA_NOISE", 0.1, 0.05, 10.0, "rad", "vision angle noise")),
+    _px4_only(_f("EKF2_EVP_NOISE", 0.1, 0.01, 10.0, "m", "vision position noise")),
+    _px4_only(_f("EKF2_EVV_NOISE", 0.1, 0.01, 10.0, "m/s", "vision velocity noise")),
+    _px4_only(_i("EKF2_GPS_CTRL", 7, 0, 15, "", "GNSS aiding (bitmask)")),
+    _px4_only(_i("EKF2_HGT_REF", 1, 0, 3, "", "height reference (3: vision)")),
+    _px4_only(_i("EKF2_IMU_CTRL", 7, 0, 7, "", "IMU bias estimation (bitmask)")),
+    _px4_only(_i("EKF2_MAG_TYPE", 0, 0, 6, "", "magnetometer fusion (5: none)")),
+    _px4_only(_i("COM_ARM_MAG_STR", 2, 0, 2, "", "magnetic field strength preflight check")),
     _f("COM_DISARM_LAND", 2.0, -1.0, 20.0, "s", "auto-disarm delay after landing (<=0 off)"),
     _f("COM_DISARM_PRFLT", 10.0, -1.0, 20.0, "s", "auto-disarm if no takeoff after arming"),
     _f("COM_OF_LOSS_T", 1.0, 0.0, 60.0, "s", "offboard loss timeout"),
@@ -82,8 +106,8 @@ PX4_PARAMS: tuple[ParamSpec, ...] = (
     # PX4's attitude loop: accepted so that configs/control/small5-px4-wide-mocap.yaml flies the
     # lab and the shim as it flies PX4; the shim's dynamics do not read them (px4_sih's
     # delay_xy_s stands for the response they set: docs/px4-observations.md (r))
-    _f("MC_PITCH_P", 6.5, 0.0, 12.0, "1/s", "pitch attitude P gain (shim: unused)"),
-    _f("MC_ROLL_P", 6.5, 0.0, 12.0, "1/s", "roll attitude P gain (shim: unused)"),
+    _px4_only(_f("MC_PITCH_P", 6.5, 0.0, 12.0, "1/s", "pitch attitude P gain")),
+    _px4_only(_f("MC_ROLL_P", 6.5, 0.0, 12.0, "1/s", "roll attitude P gain")),
     _f("MIS_TAKEOFF_ALT", 2.5, 0.0, 80.0, "m", "takeoff altitude above home"),
     _f("MPC_ACC_DOWN_MAX", 3.0, 2.0, 15.0, "m/s^2", "max downward acceleration"),
     _f("MPC_ACC_HOR", 3.0, 2.0, 15.0, "m/s^2", "horizontal acceleration in auto modes"),
@@ -160,7 +184,7 @@ class ParamStore:
             return f"expected a finite number, got {value!r}"
         if spec.is_int and x != int(x):
             return f"expected an integer, got {value!r}"
-        if not spec.min_value <= x <= spec.max_value:
+        if spec.read and not spec.min_value <= x <= spec.max_value:
             return f"{x:g} outside [{spec.min_value:g}, {spec.max_value:g}] {spec.unit}".rstrip()
         return None
 

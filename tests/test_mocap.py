@@ -11,8 +11,10 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from fleet.lab import simulate
+from formation.errors import ConfigError
 from formation.scenario import ScenarioError, load_scenario
 from sitl_shim.mocap import ORIGIN_REPEATS, VISION_AFTER_S, MocapFeed
+from sitl_shim.px4_params import ParamStore
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -142,3 +144,22 @@ def test_the_mocap_overlay_flies_the_lab_on_its_profile() -> None:
     assert sc.px4_params["MC_ROLL_P"] == sc.px4_params["MC_PITCH_P"] == 12.0
     r = simulate(sc, "sta")
     assert float(np.median(r.e_m[-20:])) < 0.5 * float(r.e_m[0]), r.e_m[[0, -1]]
+
+
+def test_the_lab_takes_the_mocap_preset_so_a_px4_run_reports_beside_it() -> None:
+    """``fleet run --autopilot px4-sih`` reports its flight next to the lab's: the lab must take
+    the preset's EKF2 parameters, which only PX4 reads (the shim stores them). Its
+    EKF2_EVA_NOISE 0.02 is below PX4's documented 0.05 and kept, as PX4 keeps it; a parameter
+    the shim reads is still refused outside its range, naming it."""
+    sc = load_scenario(
+        ROOT / "configs" / "small5-px4-wide.yaml",
+        ["duration_s=2", "metric_window_s=[1, 2]"],
+        conditions=[ROOT / "configs" / "conditions" / "px4-sih-mocap.yaml"],
+    )
+    assert sc.px4_params["EKF2_EVA_NOISE"] == 0.02 and sc.px4_params["EKF2_GPS_CTRL"] == 0
+    r = simulate(sc, "sta")
+    assert np.isfinite(r.e_m).all()
+    bad = load_scenario(ROOT / "configs" / "small5-px4-wide.yaml", ["px4_params.MPC_XY_P=9"])
+    with pytest.raises(ConfigError, match=r"params\.MPC_XY_P: 9 outside \[0, 2\]"):
+        ParamStore(dict(bad.px4_params))
+    assert ParamStore({"EKF2_EVA_NOISE": 0.02}).raw("EKF2_EVA_NOISE") == 0.02

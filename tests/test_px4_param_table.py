@@ -1,7 +1,8 @@
 """The shim's PX4 parameter table (``sitl_shim.px4_params``) against PX4 v1.16's own parameter
 metadata (``etc/extras/parameters.json.xz`` of the build in ``PX4_SIH_DIR``, default
 ``../shared/px4``): every parameter the shim knows exists in PX4 with the same type, default
-and documented range. Skipped, with the reason, where that build is missing."""
+and documented range (an enumeration's lowest and highest value). Skipped, with the reason,
+where that build is missing."""
 
 from __future__ import annotations
 
@@ -37,3 +38,7 @@ def test_the_shim_knows_a_parameter_as_px4_documents_it(
         assert spec.min_value == pytest.approx(float(p["min"])), (spec.name, "min", p["min"])
     if "max" in p:
         assert spec.max_value == pytest.approx(float(p["max"])), (spec.name, "max", p["max"])
+    values = [float(v["value"]) for v in p.get("values", [])]
+    if values:  # an enumeration: the shim's range spans exactly its values
+        assert (spec.min_value, spec.max_value) == (min(values), max(values)), (spec.name, values)
+        assert spec.default in values, (spec.name, spec.default, values)
