@@ -19,8 +19,8 @@ so an absurd value cannot break the simulation; ``raw`` is what was stored. Scen
 ``px4_params`` are stricter: ``validate`` refuses out-of-range values at load time — of the
 parameters the shim reads. The table also holds parameters only real PX4 reads (its EKF2's, its
 attitude loop's: ``read`` False), so that one scenario file flies the shim, the lab and PX4;
-for those, as PX4 does, a value outside the documented range is kept (e.g. EKF2_EVA_NOISE 0.02
-below its documented 0.05, which EKF2 v1.16 uses as given: docs/px4-observations.md (q)).
+for those, as PX4 does, a value outside the documented range is kept (EKF2_EVA_NOISE 0.02,
+below its documented 0.05, in configs/conditions/px4-sih-mocap.yaml).
 ``tests/test_px4_param_table.py`` holds every entry to the PX4 build's own parameter metadata.
 """
 

@@ -14,9 +14,14 @@
 #   / 0.019 m sd (N / E / D), as a short-correlated error independent of the vehicle.
 # With small5-px4-wide's gains and configs/control/small5-px4-wide-mocap.yaml's PX4 position
 # gains, lab seeds 1-6: e_m median 0.0154, mean of seeds (PX4's 3 boots 0.0154-0.0165, mean
-# 0.0160: -4 %). With the gains tuned on it (that overlay): 0.0122 (PX4's 6 boots 0.0127-0.0211,
-# median 0.0140: -13 %). Its leaders fly their line better than PX4's (floor 0.004 against
-# 0.005-0.011): its tilt errors are isotropic, PX4's larger east, along the leaders' baseline.
+# 0.0160: -4 %). With the gains tuned on it (that overlay's before (r)): 0.0122 (PX4's 6 boots
+# 0.0127-0.0211, median 0.0140: -13 %). Its leaders fly their line better than PX4's (floor
+# 0.004 against 0.005-0.011): its tilt errors are isotropic, PX4's larger east, along the
+# leaders' baseline.
+# PX4 with MC_ROLL_P / MC_PITCH_P 12 (that overlay since, docs/px4-observations.md (r)) answers
+# ~0.06 s sooner: --set dynamics.delay_xy_s=0.10 with it. Lab seeds 1-6 with the overlay's
+# gains then 0.0079 against PX4's 6 boots 0.0120-0.0132 (median 0.0125: the lab 37 % below;
+# its leaders' floor, 0.0034 against PX4's 0.005-0.009, is much of the gap).
 dynamics:
   kind: px4_sih
   tau_xy_s: 0.02
