@@ -653,11 +653,25 @@ class CompanionCore:
         tau = t_s - s.t0_s
         v, _ = clamp_velocity(traj.velocity(tau), self._limits)
         if self._leader_p0 is None:
-            self._leader_p0 = self._hold if self._hold is not None else self._position_fresh(now_s)
+            self._leader_p0 = self._leader_start(now_s)
         if self._leader_p0 is None:  # no position estimate: the reference velocity alone
             return _Setpoint("velocity", boot_ms, vel=v), None
         pos = self._leader_p0 + traj.displacement(tau)
         return _Setpoint("position", boot_ms, vel=v, pos=pos), None
+
+    def _leader_start(self, now_s: float) -> FloatArray | None:
+        """Where a leader's reference starts at t0 (local frame): its initial position when it
+        is within the form-up tolerance of it, so that the leaders' geometry is the scenario's
+        and not their hold errors at the start (on PX4 those put the two leaders of
+        small5-px4-wide 2-6 cm off each other for the whole flight); else, far from it (a
+        restart after a hold elsewhere), the point it holds, so that it never jumps."""
+        here = self._hold if self._hold is not None else self._position_fresh(now_s)
+        target = self.target_local
+        if target is None or here is None:
+            return here
+        if float(np.linalg.norm(here - target)) <= self.cfg.form_up_tolerance_m:
+            return target.copy()
+        return here
 
     def _hold_sp(self, now_s: float, boot_ms: int, key: object = None) -> _Setpoint:
         """Position setpoint at the point held. While OFFBOARD is not ours yet (streaming,

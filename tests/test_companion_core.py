@@ -526,3 +526,31 @@ def test_max_frame_age_must_exceed_the_sensor_latency() -> None:
     companion_config(
         load_scenario(PAPER, ["sensors.latency_s=0.3", "companion.max_frame_age_s=0.5"]), 3
     )
+
+
+@pytest.mark.parametrize(("off_m", "from_initial"), [(0.05, True), (0.6, False)])
+def test_a_leader_s_reference_starts_at_its_initial_position_when_it_holds_near_it(
+    sc: Scenario, off_m: float, from_initial: bool
+) -> None:
+    """A real autopilot holds a few centimetres off its point: the reference starts at the
+    initial position itself (the scenario's leader geometry), not where the hold happened to
+    be when ``start`` came; a leader farther than the form-up tolerance (a restart after a hold
+    elsewhere) starts from where it is instead, so that its setpoint never jumps."""
+    p = Pair(sc, 1)
+    p.run(10.0, until=lambda: p.core.session.phase is Phase.READY)
+    home = np.array([1.0, 1.0, 0.0])
+    initial = np.array([1.0, 1.0, 5.0])
+    p.veh.model.pos_enu_m = p.veh.model.pos_enu_m + np.array([0.0, off_m, 0.0])
+    p.run(0.05)  # the displaced estimate reaches the companion
+    here = p.core.pos_local.copy()
+    t0 = p.t + 0.5
+    p.command("start", t0_s=t0)
+    p.run(1.0)
+    m = p.sent[-1]
+    assert m.type_mask == 3520
+    t = m.time_boot_ms / 1000.0
+    ref = sc.agent(1).reference()
+    assert ref is not None
+    start = initial - home if from_initial else here
+    want = start + ref.displacement(t - t0)
+    np.testing.assert_allclose([m.y, m.x, -m.z], want, atol=0.002)
