@@ -134,12 +134,12 @@ def test_a_px4_formation_on_motion_capture_converges_below_the_gps_floor(
     assert_px4s_stopped(full_log, 5)
 
 
-# Six boots of this test's configuration in a row (2026-12-17, load average 1.0-6.4;
-# benchmarks/results/px4-small5-px4-wide-mocap-att12-tuned.json), min .. max: e_m median over
-# [15, 30] s 0.0120 .. 0.0132, leader floor 0.0051 .. 0.0089 (every GPS boot: 0.014 .. 0.032), so
-# 0.004 .. 0.008 above it; the hold 0.047 .. 0.053 m RMS by the estimate, at most 0.078 m in
-# truth (GPS: 0.15 .. 0.16 and 0.32 m); min separation 2.06 m in the formation, 1.39 m before it;
-# 81 .. 87 s of wall time per run. (The overlay before PX4's attitude gain, 6 boots: 0.0127 ..
+# Six boots of this test's configuration in a row (2026-12-17, load average 1.2-10.7;
+# benchmarks/results/px4-small5-px4-wide-mocap-overlay.json), min .. max: e_m median over
+# [15, 30] s 0.0120 .. 0.0148, leader floor 0.0054 .. 0.0081 (every GPS boot: 0.014 .. 0.032), so
+# 0.006 .. 0.008 above it; the hold 0.047 .. 0.056 m RMS by the estimate, at most 0.083 m in
+# truth (GPS: 0.15 .. 0.16 and 0.32 m); min separation 2.06 m in the formation, 1.44 m before it;
+# 81 .. 89 s of wall time per run. (Before PX4's attitude gain and its gains, 6 boots: 0.0127 ..
 # 0.0211, floor 0.0050 .. 0.0105.) The bounds leave room for a loaded CI machine.
 MOCAP_FLOOR_MAX = 0.013
 MOCAP_HOLD_MAX_M = 0.15
