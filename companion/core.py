@@ -653,31 +653,36 @@ class CompanionCore:
         tau = t_s - s.t0_s
         v, _ = clamp_velocity(traj.velocity(tau), self._limits)
         if self._leader_p0 is None:
-            self._leader_p0 = self._leader_start(now_s)
+            self._leader_p0 = self._leader_anchor(traj.displacement(tau), now_s)
         if self._leader_p0 is None:  # no position estimate: the reference velocity alone
             return _Setpoint("velocity", boot_ms, vel=v), None
         pos = self._leader_p0 + traj.displacement(tau)
         return _Setpoint("position", boot_ms, vel=v, pos=pos), None
 
-    def _leader_start(self, now_s: float) -> FloatArray | None:
-        """Where a leader's reference starts at t0 (local frame): its initial position when it
-        is within the form-up tolerance of it, so that the leaders' geometry is the scenario's
-        and not their hold errors at the start (on PX4 those put the two leaders of
-        small5-px4-wide 2-6 cm off each other for the whole flight); else, far from it (a
-        restart after a hold elsewhere), the point it holds, so that it never jumps."""
+    def _leader_anchor(self, moved: FloatArray, now_s: float) -> FloatArray | None:
+        """The anchor p0 of a leader's reference p0 + displacement(tau) (local frame), fixed
+        when the reference takes over, ``moved`` = the displacement at that tau. The initial
+        position when the scenario's reference is then within the form-up tolerance of the
+        point held, so that the leaders' geometry is the scenario's and not their hold errors
+        (on PX4 those put the two leaders of small5-px4-wide 2-6 cm off each other for the
+        whole flight); else (a start late after t0, a restart after a hold elsewhere) the
+        anchor that puts the reference at the point held, so that the setpoint never jumps
+        and the leader goes on from there at the reference's velocity."""
         here = self._hold if self._hold is not None else self._position_fresh(now_s)
+        if here is None:
+            return None
         target = self.target_local
-        if target is None or here is None:
-            return here
-        if float(np.linalg.norm(here - target)) <= self.cfg.form_up_tolerance_m:
+        tol = self.cfg.form_up_tolerance_m
+        if target is not None and float(np.linalg.norm(target + moved - here)) <= tol:
             return target.copy()
-        return here
+        return np.asarray(here - moved, dtype=float)
 
     def _hold_sp(self, now_s: float, boot_ms: int, key: object = None) -> _Setpoint:
         """Position setpoint at the point held. While OFFBOARD is not ours yet (streaming,
         takeoff, switching) the point follows the estimate, so that the switch is seamless;
-        ``ready`` holds the initial position; any other hold captures the estimate once on
-        entry. Without a fresh estimate: zero velocity (PX4 holds that reasonably well)."""
+        ``ready`` holds the initial position, and so does ``formation`` until t0 after it;
+        any other hold captures the estimate once on entry. Without a fresh estimate: zero
+        velocity (PX4 holds that reasonably well)."""
         phase = self.session.phase
         key = key if key is not None else phase
         here = self._position_fresh(now_s)
@@ -685,6 +690,8 @@ class CompanionCore:
             self._hold, self._hold_key = (None if here is None else here.copy()), None
         elif phase is Phase.READY and self.target_local is not None:
             self._hold, self._hold_key = self.target_local.copy(), key
+        elif key is Phase.FORMATION and self._hold_key is Phase.READY and self._hold is not None:
+            pass  # started, t0 not reached: still the initial position ``ready`` held
         elif self._hold_key != key or self._hold is None:
             if here is not None:
                 self._hold, self._hold_key = here.copy(), key

@@ -528,21 +528,20 @@ def test_max_frame_age_must_exceed_the_sensor_latency() -> None:
     )
 
 
-@pytest.mark.parametrize(("off_m", "from_initial"), [(0.05, True), (0.6, False)])
+@pytest.mark.parametrize("off_m", [0.05, 0.6])
 def test_a_leader_s_reference_starts_at_its_initial_position_when_it_holds_near_it(
-    sc: Scenario, off_m: float, from_initial: bool
+    sc: Scenario, off_m: float
 ) -> None:
     """A real autopilot holds a few centimetres off its point: the reference starts at the
     initial position itself (the scenario's leader geometry), not where the hold happened to
-    be when ``start`` came; a leader farther than the form-up tolerance (a restart after a hold
-    elsewhere) starts from where it is instead, so that its setpoint never jumps."""
+    be when ``start`` came. Pushed farther (0.6 m, beyond the form-up tolerance) it still
+    starts there: ``ready`` commanded that point all along, so the setpoint does not jump."""
     p = Pair(sc, 1)
     p.run(10.0, until=lambda: p.core.session.phase is Phase.READY)
     home = np.array([1.0, 1.0, 0.0])
     initial = np.array([1.0, 1.0, 5.0])
     p.veh.model.pos_enu_m = p.veh.model.pos_enu_m + np.array([0.0, off_m, 0.0])
     p.run(0.05)  # the displaced estimate reaches the companion
-    here = p.core.pos_local.copy()
     t0 = p.t + 0.5
     p.command("start", t0_s=t0)
     p.run(1.0)
@@ -551,6 +550,59 @@ def test_a_leader_s_reference_starts_at_its_initial_position_when_it_holds_near_
     t = m.time_boot_ms / 1000.0
     ref = sc.agent(1).reference()
     assert ref is not None
-    start = initial - home if from_initial else here
-    want = start + ref.displacement(t - t0)
+    want = initial - home + ref.displacement(t - t0)
     np.testing.assert_allclose([m.y, m.x, -m.z], want, atol=0.002)
+
+
+def test_a_leader_restarted_with_its_old_t0_goes_on_from_where_it_holds(sc: Scenario) -> None:
+    """``hold`` then ``start`` with the t0 of the first start (tau 23 s on): the reference
+    is anchored where the leader holds, so its setpoint does not jump to p0 + displacement
+    (1.7 m here, flown at full speed) and moves on at the reference's velocity."""
+    p = Pair(sc, 1)
+    p.run(10.0, until=lambda: p.core.session.phase is Phase.READY)
+    t0 = p.t
+    p.command("start", t0_s=t0)
+    p.run(20.0)
+    p.command("hold")
+    p.run(3.0)
+    assert p.core.session.phase is Phase.HOLD
+    held = p.veh.snapshot().pos_enu_m - p.core.offset_enu
+    n = len(p.sent)
+    p.command("start", t0_s=t0)
+    p.run(5.0, until=lambda: p.core.session.phase is Phase.FORMATION)
+    assert p.core.session.phase is Phase.FORMATION
+    p.run(0.1)
+    ref = sc.agent(1).reference()
+    assert ref is not None
+    first = [m for m in p.sent[n:] if m.type_mask == 3520]
+    assert first, "no position + velocity setpoint after the restart"
+    m0 = first[0]
+    np.testing.assert_allclose([m0.y, m0.x, -m0.z], held, atol=0.01)
+    p.run(2.0)
+    m = p.sent[-1]
+    moved = ref.displacement(m.time_boot_ms / 1e3 - t0) - ref.displacement(
+        m0.time_boot_ms / 1e3 - t0
+    )
+    np.testing.assert_allclose(
+        np.array([m.y, m.x, -m.z]) - [m0.y, m0.x, -m0.z], moved, atol=0.002
+    )
+
+
+def test_between_start_and_t0_the_initial_position_stays_held(sc: Scenario) -> None:
+    """``start`` before t0 changes the phase, not the point: the setpoints until t0 are the
+    initial position ``ready`` held, not the estimate of the moment (a few cm off on PX4)."""
+    p = Pair(sc, 3)
+    p.run(10.0, until=lambda: p.core.session.phase is Phase.READY)
+    p.veh.model.pos_enu_m = p.veh.model.pos_enu_m + np.array([0.08, 0.0, 0.0])
+    p.run(0.05)
+    t0 = p.t + 1.0
+    p.command("start", t0_s=t0)
+    n = len(p.sent)
+    p.run(0.9)
+    assert p.core.session.phase is Phase.FORMATION
+    before = [m for m in p.sent[n:] if m.time_boot_ms / 1e3 < t0]
+    assert len(before) > 10
+    target = np.array(sc.agent(3).initial_m) - p.core.offset_enu
+    for m in before:
+        assert m.type_mask == 3576
+        np.testing.assert_allclose([m.y, m.x, -m.z], target, atol=1e-4)
