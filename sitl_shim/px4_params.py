@@ -71,7 +71,7 @@ def _i(name: str, default: int, lo: int, hi: int, unit: str, desc: str) -> Param
     return ParamSpec(name, MAV_PARAM_TYPE_INT32, float(default), float(lo), float(hi), unit, desc)
 
 
-# PX4 v1.16 defaults and ranges (parameter reference, docs.px4.io).
+# PX4 v1.16 defaults and ranges (its parameter metadata; a bound PX4 leaves open is ±inf here).
 PX4_PARAMS: tuple[ParamSpec, ...] = (
     # EKF2's settings: accepted so that one scenario file flies the shim and real PX4
     # (configs/conditions/px4-sih-ekf.yaml, px4-sih-mocap.yaml); the shim has no EKF and does
@@ -82,16 +82,16 @@ PX4_PARAMS: tuple[ParamSpec, ...] = (
     _px4_only(_i("EKF2_EV_CTRL", 0, 0, 15, "", "external vision aiding (bitmask)")),
     _px4_only(_f("EKF2_EV_DELAY", 0.0, 0.0, 300.0, "ms", "vision delay relative to the IMU")),
     _px4_only(_i("EKF2_EV_NOISE_MD", 0, 0, 1, "", "vision noise: message (0) or parameters (1)")),
-    _px4_only(_f("EKF2_EVA_NOISE", 0.1, 0.05, 10.0, "rad", "vision angle noise")),
-    _px4_only(_f("EKF2_EVP_NOISE", 0.1, 0.01, 10.0, "m", "vision position noise")),
-    _px4_only(_f("EKF2_EVV_NOISE", 0.1, 0.01, 10.0, "m/s", "vision velocity noise")),
+    _px4_only(_f("EKF2_EVA_NOISE", 0.1, 0.05, math.inf, "rad", "vision angle noise")),
+    _px4_only(_f("EKF2_EVP_NOISE", 0.1, 0.01, math.inf, "m", "vision position noise")),
+    _px4_only(_f("EKF2_EVV_NOISE", 0.1, 0.01, math.inf, "m/s", "vision velocity noise")),
     _px4_only(_i("EKF2_GPS_CTRL", 7, 0, 15, "", "GNSS aiding (bitmask)")),
     _px4_only(_i("EKF2_HGT_REF", 1, 0, 3, "", "height reference (3: vision)")),
     _px4_only(_i("EKF2_IMU_CTRL", 7, 0, 7, "", "IMU bias estimation (bitmask)")),
     _px4_only(_i("EKF2_MAG_TYPE", 0, 0, 6, "", "magnetometer fusion (5: none)")),
     _px4_only(_i("COM_ARM_MAG_STR", 2, 0, 2, "", "magnetic field strength preflight check")),
-    _f("COM_DISARM_LAND", 2.0, -1.0, 20.0, "s", "auto-disarm delay after landing (<=0 off)"),
-    _f("COM_DISARM_PRFLT", 10.0, -1.0, 20.0, "s", "auto-disarm if no takeoff after arming"),
+    _f("COM_DISARM_LAND", 2.0, -math.inf, math.inf, "s", "auto-disarm after landing (<=0 off)"),
+    _f("COM_DISARM_PRFLT", 10.0, -math.inf, math.inf, "s", "auto-disarm, no takeoff after arming"),
     _f("COM_OF_LOSS_T", 1.0, 0.0, 60.0, "s", "offboard loss timeout"),
     _i(
         "COM_OBL_RC_ACT",
@@ -108,11 +108,11 @@ PX4_PARAMS: tuple[ParamSpec, ...] = (
     # delay_xy_s stands for the response they set: docs/px4-observations.md (r))
     _px4_only(_f("MC_PITCH_P", 6.5, 0.0, 12.0, "1/s", "pitch attitude P gain")),
     _px4_only(_f("MC_ROLL_P", 6.5, 0.0, 12.0, "1/s", "roll attitude P gain")),
-    _f("MIS_TAKEOFF_ALT", 2.5, 0.0, 80.0, "m", "takeoff altitude above home"),
+    _f("MIS_TAKEOFF_ALT", 2.5, 0.0, math.inf, "m", "takeoff altitude above home"),
     _f("MPC_ACC_DOWN_MAX", 3.0, 2.0, 15.0, "m/s^2", "max downward acceleration"),
     _f("MPC_ACC_HOR", 3.0, 2.0, 15.0, "m/s^2", "horizontal acceleration in auto modes"),
     _f("MPC_ACC_UP_MAX", 4.0, 2.0, 15.0, "m/s^2", "max upward acceleration"),
-    _f("MPC_LAND_SPEED", 0.7, 0.6, 3.0, "m/s", "landing descent speed"),
+    _f("MPC_LAND_SPEED", 0.7, 0.6, math.inf, "m/s", "landing descent speed"),
     _f("MPC_THR_HOVER", 0.5, 0.1, 0.8, "", "hover thrust"),
     _f("MPC_TILTMAX_AIR", 45.0, 20.0, 89.0, "deg", "max tilt in air"),
     _f("MPC_TKO_SPEED", 1.5, 1.0, 5.0, "m/s", "takeoff climb rate"),
@@ -126,7 +126,7 @@ PX4_PARAMS: tuple[ParamSpec, ...] = (
     _f("MPC_Z_VEL_MAX_DN", 1.5, 0.5, 4.0, "m/s", "max descent velocity"),
     _f("MPC_Z_VEL_MAX_UP", 3.0, 0.5, 8.0, "m/s", "max ascent velocity"),
     _f("MPC_Z_VEL_P_ACC", 4.0, 2.0, 15.0, "1/s", "vertical velocity P gain"),
-    _f("RTL_RETURN_ALT", 60.0, 0.0, 150.0, "m", "return altitude (shim: unused, no climb)"),
+    _f("RTL_RETURN_ALT", 60.0, 0.0, math.inf, "m", "return altitude (shim: unused, no climb)"),
 )
 
 _SPECS: dict[str, ParamSpec] = {p.name: p for p in sorted(PX4_PARAMS, key=lambda p: p.name)}

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import lzma
+import math
 from typing import Any
 
 import pytest
@@ -34,11 +35,12 @@ def test_the_shim_knows_a_parameter_as_px4_documents_it(
     assert p is not None, f"{spec.name} is not a PX4 v1.16 parameter"
     assert ("Int32" if spec.is_int else "Float") == p["type"], (spec.name, p["type"])
     assert spec.default == pytest.approx(float(p["default"])), (spec.name, p["default"])
-    if "min" in p:
-        assert spec.min_value == pytest.approx(float(p["min"])), (spec.name, "min", p["min"])
-    if "max" in p:
-        assert spec.max_value == pytest.approx(float(p["max"])), (spec.name, "max", p["max"])
     values = [float(v["value"]) for v in p.get("values", [])]
+    # a bound PX4 does not document is none in the shim either: it refuses nothing PX4 takes
+    lo = float(p["min"]) if "min" in p else (min(values) if values else -math.inf)
+    hi = float(p["max"]) if "max" in p else (max(values) if values else math.inf)
+    assert spec.min_value == pytest.approx(lo), (spec.name, "min", p.get("min"))
+    assert spec.max_value == pytest.approx(hi), (spec.name, "max", p.get("max"))
     if values:  # an enumeration: the shim's range spans exactly its values
         assert (spec.min_value, spec.max_value) == (min(values), max(values)), (spec.name, values)
         assert spec.default in values, (spec.name, spec.default, values)
