@@ -89,6 +89,8 @@ PX4_PARAMS: tuple[ParamSpec, ...] = (
     _px4_only(_i("EKF2_HGT_REF", 1, 0, 3, "", "height reference (3: vision)")),
     _px4_only(_i("EKF2_IMU_CTRL", 7, 0, 7, "", "IMU bias estimation (bitmask)")),
     _px4_only(_i("EKF2_MAG_TYPE", 0, 0, 6, "", "magnetometer fusion (5: none)")),
+    _px4_only(_f("EKF2_TAU_POS", 0.25, 0.1, 1.0, "s", "output predictor position tau")),
+    _px4_only(_f("EKF2_TAU_VEL", 0.25, -math.inf, 1.0, "s", "output predictor velocity tau")),
     _px4_only(_i("COM_ARM_MAG_STR", 2, 0, 2, "", "magnetic field strength preflight check")),
     _f("COM_DISARM_LAND", 2.0, -math.inf, math.inf, "s", "auto-disarm after landing (<=0 off)"),
     _f("COM_DISARM_PRFLT", 10.0, -math.inf, math.inf, "s", "auto-disarm, no takeoff after arming"),
@@ -106,6 +108,8 @@ PX4_PARAMS: tuple[ParamSpec, ...] = (
     # PX4's attitude loop: accepted so that configs/control/small5-px4-wide-mocap.yaml flies the
     # lab and the shim as it flies PX4; the shim's dynamics do not read them (px4_sih's
     # delay_xy_s stands for the response they set: docs/px4-observations.md (r))
+    _px4_only(_f("IMU_DGYRO_CUTOFF", 30.0, 0.0, 1000.0, "Hz", "D-term (angular accel.) filter")),
+    _px4_only(_f("IMU_GYRO_CUTOFF", 40.0, 0.0, 1000.0, "Hz", "gyro low-pass filter")),
     _px4_only(_f("MC_PITCH_P", 6.5, 0.0, 12.0, "1/s", "pitch attitude P gain")),
     _px4_only(_f("MC_ROLL_P", 6.5, 0.0, 12.0, "1/s", "roll attitude P gain")),
     _f("MIS_TAKEOFF_ALT", 2.5, 0.0, math.inf, "m", "takeoff altitude above home"),
