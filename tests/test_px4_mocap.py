@@ -112,9 +112,9 @@ def test_a_px4_formation_on_motion_capture_converges_below_the_gps_floor(
     """small5-px4-wide on five PX4s positioned by the mocap feed, with the gains and PX4
     position gains of ``configs/control/small5-px4-wide-mocap.yaml``: the whole flight
     (takeoff, form-up, 10 s hold, 30 s of formation) through the fleet launcher, which waits
-    for the PX4s to align until the shim feeds them. The leaders fly their line on it, so the
-    leader floor falls below the 0.014 .. 0.032 of every GPS boot, the holds tighten, and the
-    formation converges to within a hundredth of that floor; every PX4 is stopped."""
+    for the PX4s to align until the shim feeds them. The leaders fly their line on it (EKF2's
+    output predictor tight), so the leader floor falls far below every GPS boot's, the holds
+    tighten, and the formation converges to within 0.015 of that floor; every PX4 is stopped."""
     out, full_log, rc = mocap_run
     log = full_log[-4000:]
     summary = json.loads((out / "summary.json").read_text())
@@ -134,13 +134,14 @@ def test_a_px4_formation_on_motion_capture_converges_below_the_gps_floor(
     assert_px4s_stopped(full_log, 5)
 
 
-# Six boots of this test's configuration in a row (2026-12-17, load average 1.2-10.7;
-# benchmarks/results/px4-small5-px4-wide-mocap-overlay.json), min .. max: e_m median over
-# [15, 30] s 0.0120 .. 0.0148, leader floor 0.0054 .. 0.0081 (every GPS boot: 0.014 .. 0.032), so
-# 0.006 .. 0.008 above it; the hold 0.047 .. 0.056 m RMS by the estimate, at most 0.083 m in
-# truth (GPS: 0.15 .. 0.16 and 0.32 m); min separation 2.06 m in the formation, 1.44 m before it;
-# 81 .. 89 s of wall time per run. (Before PX4's attitude gain and its gains, 6 boots: 0.0127 ..
-# 0.0211, floor 0.0050 .. 0.0105.) The bounds leave room for a loaded CI machine.
-MOCAP_FLOOR_MAX = 0.013
-MOCAP_HOLD_MAX_M = 0.15
-MOCAP_ABOVE_FLOOR = 0.03
+# Twelve boots of this test's configuration (2026-12-17, load average 2.8-11.6;
+# benchmarks/results/px4-small5-px4-wide-mocap-preset.json), min .. max: e_m median over
+# [15, 30] s 0.0082 .. 0.0113, leader floor 0.0022 .. 0.0045 (every GPS boot: 0.010 .. 0.032), so
+# 0.0055 .. 0.0069 above it; the hold 0.037 .. 0.044 m RMS by the estimate, at most 0.052 m in
+# truth (GPS: 0.13 .. 0.16 and 0.37 m); min separation 2.10 m in the formation, 1.48 m before it;
+# 77 .. 81 s of wall time per run. With EKF2's output predictor at PX4's defaults (9 boots:
+# 0.0111 .. 0.0148, floor 0.0045 .. 0.0081, truth up to 0.083 m) the floor bound fails in most
+# boots. The bounds leave room for a loaded CI machine.
+MOCAP_FLOOR_MAX = 0.006
+MOCAP_HOLD_MAX_M = 0.1
+MOCAP_ABOVE_FLOOR = 0.015

@@ -4,7 +4,11 @@
 # 5 mm, 0.02 m/s per axis; sitl_shim/mocap.py) and EKF2 fuses it instead of GPS, baro and
 # magnetometer: vision position, velocity and yaw (EKF2_EV_CTRL 15), vision as the height
 # reference (EKF2_HGT_REF 3), with the noise it is told (EKF2_EV_NOISE_MD 1: EKF2_EVP_NOISE
-# 0.01 m, EKF2_EVV_NOISE 0.05 m/s, EKF2_EVA_NOISE 0.02 rad).
+# 0.01 m, EKF2_EVV_NOISE 0.05 m/s, EKF2_EVA_NOISE 0.02 rad). EKF2's output predictor (what the
+# position loop flies) follows the filter tightly (EKF2_TAU_POS 0.1 s, its minimum; EKF2_TAU_VEL
+# 0.05 s; both 0.25 by default): left at the defaults it integrates SIH's noisy accelerometer
+# between corrections, and its estimate wandered 1-2.7 cm per axis off the truth (0.5 s
+# correlation time) under this 5 mm feed (docs/px4-observations.md (s)).
 #   fleet run configs/small5-px4-wide.yaml --autopilot px4-sih --px4 ../shared/px4 \
 #       --conditions configs/conditions/px4-sih-mocap.yaml
 # The room: PX4's default home latitude/longitude, its floor at 0 m AMSL (PX4's EKF2 keeps its
@@ -27,3 +31,5 @@ px4_params:
   EKF2_EVP_NOISE: 0.01
   EKF2_EVV_NOISE: 0.05
   EKF2_EVA_NOISE: 0.02
+  EKF2_TAU_POS: 0.1
+  EKF2_TAU_VEL: 0.05
