@@ -20,8 +20,12 @@
 # leaders' baseline.
 # PX4 with MC_ROLL_P / MC_PITCH_P 12 (that overlay since, docs/px4-observations.md (r)) answers
 # ~0.06 s sooner: --set dynamics.delay_xy_s=0.10 with it. Lab seeds 1-6 with the overlay's
-# gains then 0.0079 against PX4's 6 boots 0.0120-0.0132 (median 0.0125: the lab 37 % below;
-# its leaders' floor, 0.0034 against PX4's 0.005-0.009, is much of the gap).
+# gains then 0.0069-0.0087 (mean 0.0080, floor 0.0027-0.0038) against PX4's 12 boots with
+# conditions/px4-sih-mocap.yaml as it is now (EKF2's output predictor tight, (s)): 0.0082-0.0113,
+# median 0.0090, floor 0.0022-0.0045 (the lab 11 % below). With the output predictor at PX4's
+# defaults PX4's leaders flew worse than these (floor 0.0045-0.008; e_m 0.0111-0.0148, median
+# 0.0125, the lab 36 % below). The estimate error here is the defaults' size, not modelled on
+# the output predictor: its leaders fly as PX4's now do all the same.
 dynamics:
   kind: px4_sih
   tau_xy_s: 0.02
