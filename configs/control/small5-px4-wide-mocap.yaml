@@ -17,9 +17,11 @@
 #     --conditions configs/control/small5-px4-wide-mocap.yaml --set dynamics.delay_xy_s=0.10
 #     --seeds 3 --budget 120 --jobs 1
 #   (from the gains tuned for 0.16 s on the same profile; lab e_m median of seeds 0.0083 -> 0.0077).
-# On five real PX4s, 6 boots: e_m median 0.0120-0.0132 (0.0127-0.0211 before the attitude gain
-# and these gains), 0.004-0.008 above a leader floor of 0.005-0.009
-# (benchmarks/results/px4-small5-px4-wide-mocap-att12-tuned.json; README "Flying real PX4").
+# On five real PX4s with px4-sih-mocap.yaml as it is now (EKF2's output predictor tight), 12
+# boots: e_m median 0.0082-0.0113 (median 0.0090), 0.0055-0.0069 above a leader floor of
+# 0.0022-0.0045 (benchmarks/results/px4-small5-px4-wide-mocap-preset.json); with the output
+# predictor at PX4's defaults 0.0111-0.0148 in 9 boots, and 0.0127-0.0211 before the attitude
+# gain and these gains (README "Flying real PX4").
 px4_params:
   MPC_XY_P: 2.0
   MPC_XY_VEL_P_ACC: 5.0
