@@ -635,8 +635,7 @@ class CompanionCore:
             self._leader_p0 = None
         if output is Output.FORM_UP:
             return self._form_up_sp(t_s, now_s, boot_ms), None
-        active = output is Output.FORMATION and s.t0_s is not None and t_s >= s.t0_s
-        if not active:
+        if not self._formation_active(t_s):
             if self.follower is not None:  # held by the autopilot's position loop: ~0 accel
                 self.follower.note_command(t_s, ZERO3)
             return self._hold_sp(now_s, boot_ms), None
@@ -658,6 +657,11 @@ class CompanionCore:
             return _Setpoint("velocity", boot_ms, vel=v), None
         pos = self._leader_p0 + traj.displacement(tau)
         return _Setpoint("position", boot_ms, vel=v, pos=pos), None
+
+    def _formation_active(self, t_s: float) -> bool:
+        """The control law runs at fleet time ``t_s``: in ``formation`` and t0 reached."""
+        s = self.session
+        return s.output is Output.FORMATION and s.t0_s is not None and t_s >= s.t0_s
 
     def _leader_anchor(self, moved: FloatArray, now_s: float) -> FloatArray | None:
         """The anchor p0 of a leader's reference p0 + displacement(tau) (local frame), fixed
@@ -877,10 +881,9 @@ class CompanionCore:
         if self.session.output is Output.FORM_UP:
             sp = self._form_up_sp(t, now_s, last.boot_ms)
         else:
+            # after t0 a frame gap is a neighbour unseen; before it, the phase's own hold
             sp = self._hold_sp(
-                now_s,
-                last.boot_ms,
-                key="unhealthy" if self.session.output is Output.FORMATION else None,
+                now_s, last.boot_ms, key="unhealthy" if self._formation_active(t) else None
             )
         return self._send_setpoint(sp, now_s)
 

@@ -590,18 +590,23 @@ def test_a_leader_restarted_with_its_old_t0_goes_on_from_where_it_holds(sc: Scen
 
 def test_between_start_and_t0_the_initial_position_stays_held(sc: Scenario) -> None:
     """``start`` before t0 changes the phase, not the point: the setpoints until t0 are the
-    initial position ``ready`` held, not the estimate of the moment (a few cm off on PX4)."""
+    initial position ``ready`` held, not the estimate of the moment (a few cm off on PX4),
+    also through a frame gap shorter than the bearing timeout."""
     p = Pair(sc, 3)
     p.run(10.0, until=lambda: p.core.session.phase is Phase.READY)
     p.veh.model.pos_enu_m = p.veh.model.pos_enu_m + np.array([0.08, 0.0, 0.0])
     p.run(0.05)
-    t0 = p.t + 1.0
+    t0 = p.t + 2.0
     p.command("start", t0_s=t0)
     n = len(p.sent)
-    p.run(0.9)
+    p.run(0.5)
+    p.frames = False  # a frame gap before t0 (keep-alive setpoints past stale_after_s)
+    p.run(0.8)
+    p.frames = True
+    p.run(0.5)
     assert p.core.session.phase is Phase.FORMATION
     before = [m for m in p.sent[n:] if m.time_boot_ms / 1e3 < t0]
-    assert len(before) > 10
+    assert len(before) > 30
     target = np.array(sc.agent(3).initial_m) - p.core.offset_enu
     for m in before:
         assert m.type_mask == 3576
